@@ -1,0 +1,42 @@
+# dimreturn: two commands, `make book` and `make test`, each creating .venv from the lock if missing.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+BUDGET ?= quick
+RESULTS ?= results
+STAMP := $(VENV)/.installed-$(shell cat environment.lock pyproject.toml | sha1sum | cut -c1-12)
+
+export JAX_PLATFORMS ?= cpu
+export PYTHONHASHSEED := 0
+export MPLBACKEND := Agg
+
+.PHONY: venv book test unit lock clean-book
+
+venv: $(STAMP)
+
+$(STAMP): environment.lock pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r environment.lock
+	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	@rm -f $(VENV)/.installed-*; touch $@
+
+# Execute every notebook at BUDGET with papermill (the results store makes this incremental), then render.
+book: $(STAMP)
+	$(BIN)/python -m dimreturn.book --budget $(BUDGET) --results $(RESULTS)
+	@echo "The book is at $(CURDIR)/_build/html/index.html"
+
+# The whole suite: unit tests, then every notebook at the smoke budget and a checked build of the book.
+test: $(STAMP)
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+
+unit: $(STAMP)
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests -m "not book"
+
+# Regenerate environment.lock from pyproject.toml (needs network to the package registry).
+lock:
+	@test -x .venv-lock/bin/uv || ($(PYTHON) -m venv .venv-lock && .venv-lock/bin/pip install --quiet uv)
+	.venv-lock/bin/uv pip compile pyproject.toml --extra dev --python-version 3.11 --generate-hashes -o environment.lock
+
+clean-book:
+	rm -rf _build

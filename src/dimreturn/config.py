@@ -1,0 +1,361 @@
+"""Experiment configuration: one frozen, validated dataclass per run.
+
+A :class:`Config` names a point of the paper's grid (env, agent, expansion, model, horizon,
+particles, gamma) plus the budget it runs at. Everything else -- step counts, batch sizes,
+learning rates -- is filled in at construction from the per-env paper presets
+(:data:`ENV_PRESETS`, the paper's Table ``tab:hyper_parameters``) and the budget
+(:data:`BUDGETS`), so a stored ``config.json`` is complete and its hash is a stable key.
+
+Bad values raise :class:`ValueError` naming the field, the value and what is allowed, before
+anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+CONTINUOUS_ENVS = ("inverted_pendulum", "cartpole_swingup", "hopper", "walker2d", "halfcheetah")
+DISCRETE_ENVS = ("breakout", "freeway", "asterix", "space_invaders")
+ENVS = CONTINUOUS_ENVS + DISCRETE_ENVS
+AGENTS = ("sac", "ddpg", "dqn")
+EXPANSIONS = ("none", "critic", "actor", "retrace")
+MODELS = ("oracle", "ensemble")
+BUDGET_NAMES = ("smoke", "quick", "paper")
+PAPER_HORIZONS = (0, 1, 3, 5, 10, 20, 30)
+DQN_HORIZONS = (0, 1, 3, 5, 10)
+
+#: Bumped whenever the meaning of a stored record changes; part of every record key.
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class EnvPreset:
+    """The paper's per-environment settings (tex: ``tab:hyper_parameters``, PAPER_SPEC.md)."""
+
+    name: str
+    family: str  # "brax" or "minatar"
+    total_steps: int  # collected transitions at the paper budget (warm-up included)
+    num_envs: int
+    action_repeat: int
+    gamma: float
+    batch_size: int
+    min_replay: int
+    max_replay: int
+    episode_length: int  # simulator steps per episode; agent steps = episode_length // action_repeat
+    num_evals: int  # evaluations along a paper-budget run
+
+
+ENV_PRESETS: dict[str, EnvPreset] = {
+    p.name: p
+    for p in (
+        EnvPreset("inverted_pendulum", "brax", 10_000, 1, 4, 0.95, 256, 512, 2**20, 1000, 100),
+        EnvPreset("cartpole_swingup", "brax", 100_000, 1, 2, 0.99, 256, 512, 2**20, 1000, 100),
+        EnvPreset("hopper", "brax", 1_000_000, 128, 2, 0.99, 256, 2**16, 2**20, 1000, 200),
+        EnvPreset("walker2d", "brax", 1_000_000, 128, 2, 0.99, 256, 2**16, 2**20, 1000, 200),
+        EnvPreset("halfcheetah", "brax", 1_000_000, 128, 1, 0.95, 512, 2**16, 2**20, 1000, 200),
+        # MinAtar, reference DQN of Young & Tian (2019): frames = agent steps (no frame skip in
+        # gymnax), replay 100k, batch 32, replay start 5000. Episodes end by the game itself;
+        # the cap below only bounds evaluation rollouts.
+        EnvPreset("breakout", "minatar", 5_000_000, 1, 1, 0.99, 32, 5_000, 100_000, 10_000, 100),
+        EnvPreset("freeway", "minatar", 5_000_000, 1, 1, 0.99, 32, 5_000, 100_000, 10_000, 100),
+        EnvPreset("asterix", "minatar", 5_000_000, 1, 1, 0.99, 32, 5_000, 100_000, 10_000, 100),
+        EnvPreset("space_invaders", "minatar", 5_000_000, 1, 1, 0.99, 32, 5_000, 100_000, 10_000, 100),
+    )
+}
+
+
+@dataclass(frozen=True)
+class ContinuousHyper:
+    """SAC / DDPG settings shared by every env (PAPER_SPEC.md, tex ``tab:hyper_parameters``)."""
+
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 5e-5
+    alpha_init: float = 1.0
+    target_entropy_scale: float = -0.5  # target entropy = scale * |A|
+    tau: float = 0.005
+    hidden: tuple[int, ...] = (256, 256)
+    retrace_lambda: float = 1.0
+    exploration_noise: float = 0.1  # DDPG: Gaussian noise std before the tanh
+    updates_per_step: int = 1  # gradient updates per collected transition
+
+
+@dataclass(frozen=True)
+class DQNHyper:
+    """DQN on MinAtar. Young & Tian (2019) where the paper is silent; choices marked."""
+
+    lr: float = 2.5e-4
+    # Young & Tian used centred RMSProp (alpha 0.95, eps 0.01); we use Adam (eps 0.01/32), the
+    # optimiser of most current JAX DQNs (PureJaxRL, rejax). The paper does not say.
+    optimizer: str = "adam"
+    eps_start: float = 1.0
+    eps_end: float = 0.1
+    eps_steps: int = 100_000  # frames over which epsilon decays linearly
+    eval_eps: float = 0.0  # greedy evaluation
+    target_period: int = 1_000  # frames between hard target-network updates
+    hidden: int = 128  # conv 16 filters 3x3 stride 1, then dense 128
+    conv_features: int = 16
+    retrace_lambda: float = 1.0
+    updates_per_step: int = 1
+
+
+@dataclass(frozen=True)
+class EnsembleHyper:
+    """MBPO-style probabilistic ensemble (tex appendix 'Learned Dynamics Model')."""
+
+    members: int = 5
+    hidden: tuple[int, ...] = (256, 256, 256, 256)
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    logvar_min_init: float = -10.0
+    logvar_max_init: float = 0.5
+    logvar_bound_penalty: float = 0.01
+    batch_size: int = 256
+    updates_per_step: float = 1.0  # model gradient steps per collected transition
+    holdout_fraction: float = 0.1  # transitions kept out of training, for held-out metrics
+    pretrain_steps: int = 1_000  # gradient steps on the warm-up data before training starts
+
+
+@dataclass(frozen=True)
+class BudgetSpec:
+    """What a budget changes. ``None`` keeps the paper's value."""
+
+    name: str
+    seeds: int
+    eval_envs: int
+    steps_fraction: float | None = None  # of the paper's total_steps (continuous)
+    steps_cap: Mapping[str, int] = field(default_factory=dict)  # per-env absolute step counts
+    num_envs_cap: int | None = None
+    min_replay: int | None = None
+    batch_size: int | None = None
+    max_replay: int | None = None
+    episode_length: int | None = None
+    num_evals: int | None = None
+    ensemble_pretrain_steps: int | None = None
+    dqn_eps_steps: int | None = None
+    dqn_target_period: int | None = None
+
+
+BUDGETS: dict[str, BudgetSpec] = {
+    # Every code path, numbers meaningless: tiny buffers, short episodes, two evaluations.
+    "smoke": BudgetSpec(
+        "smoke", seeds=2, eval_envs=2, steps_cap={e: 96 for e in ENVS}, num_envs_cap=2,
+        min_replay=32, batch_size=16, max_replay=512, episode_length=60, num_evals=2,
+        ensemble_pretrain_steps=4, dqn_eps_steps=64, dqn_target_period=16,
+    ),
+    # A CPU machine: the small envs at paper scale, the large ones shortened; fewer seeds.
+    "quick": BudgetSpec(
+        "quick", seeds=5, eval_envs=16,
+        steps_cap={"cartpole_swingup": 50_000, "hopper": 100_000, "walker2d": 100_000,
+                   "halfcheetah": 100_000, "breakout": 500_000, "freeway": 500_000,
+                   "asterix": 500_000, "space_invaders": 500_000},
+        num_envs_cap=16, min_replay=None, num_evals=50, ensemble_pretrain_steps=500,
+        dqn_eps_steps=50_000,
+    ),
+    "paper": BudgetSpec("paper", seeds=9, eval_envs=128),
+}
+
+
+def _fail(name: str, value: Any, allowed: str) -> None:
+    raise ValueError(f"config field '{name}' = {value!r} is not allowed; allowed: {allowed}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """One run: a point of the paper's grid at a budget, with every hyperparameter resolved.
+
+    Fields left ``None`` are filled from :data:`ENV_PRESETS` and :data:`BUDGETS`; fields that do
+    not apply to the agent or model are ``None`` in the stored config, so they cannot change a
+    record key. ``horizon = 0`` is the plain agent whatever the expansion, so it is stored as
+    ``expansion = "none"`` and every method shares one baseline run.
+    """
+
+    env: str
+    agent: str = "sac"
+    expansion: str = "none"
+    model: str | None = "oracle"
+    horizon: int = 0
+    particles: int = 1
+    gamma: float | None = None
+    seeds: int | None = None
+    budget: str = "quick"
+    # Schedule (preset x budget).
+    total_steps: int | None = None
+    num_envs: int | None = None
+    action_repeat: int | None = None
+    episode_length: int | None = None
+    min_replay: int | None = None
+    max_replay: int | None = None
+    batch_size: int | None = None
+    num_evals: int | None = None
+    eval_envs: int | None = None
+    # Agent and model hyperparameters.
+    continuous: ContinuousHyper | None = None
+    dqn: DQNHyper | None = None
+    ensemble: EnsembleHyper | None = None
+
+    def __post_init__(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
+        if self.env not in ENVS:
+            _fail("env", self.env, ", ".join(ENVS))
+        if self.agent not in AGENTS:
+            _fail("agent", self.agent, ", ".join(AGENTS))
+        if self.expansion not in EXPANSIONS:
+            _fail("expansion", self.expansion, ", ".join(EXPANSIONS))
+        if self.budget not in BUDGET_NAMES:
+            _fail("budget", self.budget, ", ".join(BUDGET_NAMES))
+        if self.model is not None and self.model not in MODELS:
+            _fail("model", self.model, ", ".join(MODELS))
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 0:
+            _fail("horizon", self.horizon, "an integer >= 0 (the paper uses 0, 1, 3, 5, 10, 20, 30)")
+        if not isinstance(self.particles, int) or isinstance(self.particles, bool) or self.particles < 1:
+            _fail("particles", self.particles, "an integer >= 1")
+        preset = ENV_PRESETS[self.env]
+        discrete = preset.family == "minatar"
+        if self.agent == "dqn" and not discrete:
+            _fail("agent", self.agent, f"sac or ddpg for the continuous env '{self.env}'")
+        if self.agent != "dqn" and discrete:
+            _fail("agent", self.agent, f"dqn for the discrete env '{self.env}'")
+        if self.agent == "dqn" and self.expansion == "actor":
+            _fail("expansion", self.expansion, "none, critic or retrace with dqn (it has no actor)")
+        if self.expansion == "none" and self.horizon > 0:
+            _fail("horizon", self.horizon, "0 with expansion 'none' (choose critic, actor or retrace)")
+        if self.expansion == "retrace" and self.model == "ensemble":
+            _fail("model", self.model, "oracle or None with retrace (it uses replayed trajectories, no model)")
+        if self.agent == "dqn" and self.model == "ensemble":
+            _fail("model", self.model, "oracle with dqn (the paper's discrete part has no learned model)")
+        if self.particles > 1 and self.expansion not in ("critic", "actor"):
+            _fail("particles", self.particles, "1 unless expansion is critic or actor")
+        if self.particles > 1 and self.agent in ("ddpg", "dqn"):
+            _fail("particles", self.particles, f"1 with {self.agent} (deterministic targets need no particles)")
+        if self.gamma is not None and not (0.0 <= self.gamma < 1.0):
+            _fail("gamma", self.gamma, "a number in [0, 1)")
+        if self.seeds is not None and (not isinstance(self.seeds, int) or self.seeds < 1):
+            _fail("seeds", self.seeds, "an integer >= 1")
+
+        # Canonical form: H = 0 is the plain agent; the model matters only for CE and AE.
+        if self.horizon == 0:
+            set_("expansion", "none")
+            set_("particles", 1)
+        if self.expansion in ("critic", "actor"):
+            set_("model", self.model or "oracle")
+        else:
+            set_("model", None)
+
+        budget = BUDGETS[self.budget]
+        total = budget.steps_cap.get(self.env, preset.total_steps)
+        if budget.steps_fraction is not None:
+            total = int(total * budget.steps_fraction)
+        num_envs = min(preset.num_envs, budget.num_envs_cap or preset.num_envs)
+        defaults = dict(
+            gamma=preset.gamma,
+            seeds=budget.seeds,
+            total_steps=total,
+            num_envs=num_envs,
+            action_repeat=preset.action_repeat,
+            episode_length=budget.episode_length or preset.episode_length,
+            min_replay=budget.min_replay or preset.min_replay,
+            max_replay=budget.max_replay or preset.max_replay,
+            batch_size=budget.batch_size or preset.batch_size,
+            num_evals=budget.num_evals or preset.num_evals,
+            eval_envs=budget.eval_envs,
+        )
+        for k, v in defaults.items():
+            if getattr(self, k) is None:
+                set_(k, v)
+        if discrete:
+            set_("continuous", None)
+            dqn = self.dqn or DQNHyper()
+            if self.dqn is None and budget.dqn_eps_steps:
+                dqn = dataclasses.replace(dqn, eps_steps=budget.dqn_eps_steps)
+            if self.dqn is None and budget.dqn_target_period:
+                dqn = dataclasses.replace(dqn, target_period=budget.dqn_target_period)
+            set_("dqn", dqn)
+        else:
+            set_("dqn", None)
+            set_("continuous", self.continuous or ContinuousHyper())
+        if self.model == "ensemble":
+            ens = self.ensemble or EnsembleHyper()
+            if self.ensemble is None and budget.ensemble_pretrain_steps:
+                ens = dataclasses.replace(ens, pretrain_steps=budget.ensemble_pretrain_steps)
+            set_("ensemble", ens)
+        else:
+            set_("ensemble", None)
+        self._check_schedule()
+
+    def _check_schedule(self) -> None:
+        for name in ("total_steps", "num_envs", "action_repeat", "episode_length", "min_replay",
+                     "max_replay", "batch_size", "num_evals", "eval_envs"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                _fail(name, v, "an integer >= 1")
+        if self.episode_length < self.action_repeat:
+            _fail("episode_length", self.episode_length, f">= action_repeat ({self.action_repeat})")
+        if self.min_replay > self.max_replay:
+            _fail("min_replay", self.min_replay, f"<= max_replay ({self.max_replay})")
+        if self.total_steps < self.min_replay + self.num_envs * self.num_evals:
+            _fail("total_steps", self.total_steps,
+                  f">= min_replay + num_envs * num_evals = {self.min_replay + self.num_envs * self.num_evals}")
+        if self.min_replay < self.batch_size:
+            _fail("min_replay", self.min_replay, f">= batch_size ({self.batch_size})")
+
+    # ----- derived quantities --------------------------------------------------------------
+    @property
+    def preset(self) -> EnvPreset:
+        return ENV_PRESETS[self.env]
+
+    @property
+    def discrete(self) -> bool:
+        return self.preset.family == "minatar"
+
+    @property
+    def episode_steps(self) -> int:
+        """Agent steps per episode (simulator steps / action repeat)."""
+        return self.episode_length // self.action_repeat
+
+    @property
+    def method(self) -> str:
+        """The paper's row label: 'sac', 'sac-ce-oracle', 'ddpg-ae-ensemble', 'dqn-retrace', ..."""
+        short = {"none": "", "critic": "ce", "actor": "ae", "retrace": "retrace"}[self.expansion]
+        parts = [self.agent] + ([short] if short else []) + ([self.model] if self.model else [])
+        return "-".join(parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    @property
+    def key(self) -> str:
+        """Stable record key: hash of the canonical config and the schema version."""
+        payload = f"v{SCHEMA_VERSION}:{self.to_json()}".encode()
+        return hashlib.sha256(payload).hexdigest()[:16]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Config":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"config has unknown fields {sorted(unknown)}")
+        for name, typ in (("continuous", ContinuousHyper), ("dqn", DQNHyper), ("ensemble", EnsembleHyper)):
+            if isinstance(d.get(name), Mapping):
+                sub = dict(d[name])
+                for k, v in sub.items():
+                    if isinstance(v, list):
+                        sub[k] = tuple(v)
+                d[name] = typ(**sub)
+        return cls(**d)
+
+    def replace(self, **changes: Any) -> "Config":
+        """A new validated config; derived fields are recomputed unless given."""
+        base = {k: getattr(self, k) for k in ("env", "agent", "expansion", "model", "horizon",
+                                              "particles", "gamma", "seeds", "budget")}
+        if "env" in changes or "budget" in changes:
+            base["gamma"] = None
+        base.update(changes)
+        return Config(**base)

@@ -1,0 +1,283 @@
+"""SAC and DDPG with critic expansion, actor expansion and Retrace: one agent family.
+
+SAC and DDPG differ only where the paper says they do (the policy kind and the entropy
+term): SAC has a tanh-Gaussian policy, a learned temperature (target entropy
+``-0.5 |A|``) and is evaluated with its stochastic policy; DDPG has a deterministic policy,
+``alpha = 0``, exploration noise before the tanh, target networks for both actor and critic,
+and is evaluated with its mean action. Every target and objective is
+:func:`dimreturn.estimators.n_step_return` or :func:`dimreturn.estimators.retrace_target`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from dimreturn import estimators, replay as rb
+from dimreturn.config import Config
+from dimreturn.envs.base import Env
+from dimreturn.models import DynamicsModel, rollout
+from dimreturn.networks import MLP, GaussianPolicy, Normalizer, TwinQ, tanh_log_prob
+from dimreturn.train_utils import grad_stats, soft_update
+
+
+@struct.dataclass
+class Params:
+    policy: Any
+    critic: Any
+    target_critic: Any
+    target_policy: Any  # DDPG only (None for SAC)
+    log_alpha: jax.Array
+
+
+@struct.dataclass
+class AgentState:
+    params: Params
+    policy_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    model_params: Any  # dynamics-model parameters (None for the oracle)
+    model_opt: Any
+
+
+class ContinuousAgent:
+    """SAC (``config.agent == 'sac'``) or DDPG (``'ddpg'``) with the configured expansion."""
+
+    def __init__(self, config: Config, env: Env, model: DynamicsModel | None):
+        self.config = config
+        self.hp = config.continuous
+        self.env = env
+        self.model = model
+        self.sac = config.agent == "sac"
+        self.expansion = config.expansion
+        self.horizon = config.horizon
+        self.particles = config.particles
+        self.gamma = config.gamma
+        A = env.action_size
+        self.action_size = A
+        self.target_entropy = self.hp.target_entropy_scale * A
+        if self.sac:
+            self.policy_net = GaussianPolicy(self.hp.hidden, A)
+        else:
+            self.policy_net = MLP(self.hp.hidden, A)
+        self.critic_net = TwinQ(self.hp.hidden)
+        self.policy_tx = optax.adam(self.hp.actor_lr)
+        self.critic_tx = optax.adam(self.hp.critic_lr)
+        self.alpha_tx = optax.adam(self.hp.alpha_lr)
+        # What the replay must keep for this expansion (snapshots are the costly part).
+        self.replay_fields = {"snapshot": self.expansion == "actor" and self._model_needs_snapshots(),
+                              "next_snapshot": self.expansion == "critic" and self._model_needs_snapshots()}
+        self.window = self.horizon + 1 if self.expansion == "retrace" else 1
+
+    def _model_needs_snapshots(self) -> bool:
+        return self.model is not None and self.model.needs_snapshots
+
+    # ----- initialisation -----------------------------------------------------------------
+    def init(self, key: jax.Array, obs_shape: tuple[int, ...]) -> AgentState:
+        k_pi, k_q = jax.random.split(key)
+        obs = jnp.zeros(obs_shape)
+        act = jnp.zeros((self.action_size,))
+        policy = self.policy_net.init(k_pi, obs)
+        critic = self.critic_net.init(k_q, obs, act)
+        log_alpha = jnp.log(jnp.asarray(self.hp.alpha_init if self.sac else 1.0, jnp.float32))
+        params = Params(policy, critic, critic, None if self.sac else policy, log_alpha)
+        return AgentState(params, self.policy_tx.init(policy), self.critic_tx.init(critic),
+                          self.alpha_tx.init(log_alpha), None, None)
+
+    def alpha(self, params: Params) -> jax.Array:
+        return jnp.exp(params.log_alpha) if self.sac else jnp.zeros(())
+
+    # ----- the policy ---------------------------------------------------------------------
+    def _dist(self, policy_params: Any, nobs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Pre-tanh mean and std. DDPG's behaviour is its mean plus fixed Gaussian noise."""
+        if self.sac:
+            return self.policy_net.apply(policy_params, nobs)
+        mean = self.policy_net.apply(policy_params, nobs)
+        return mean, jnp.full_like(mean, self.hp.exploration_noise)
+
+    def sample(self, policy_params: Any, nobs: jax.Array, key: jax.Array
+               ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Behaviour sample: (action, pre-tanh action, log-prob), reparameterised."""
+        mean, std = self._dist(policy_params, nobs)
+        raw = mean + std * jax.random.normal(key, mean.shape)
+        return jnp.tanh(raw), raw, tanh_log_prob(mean, std, raw)
+
+    def random_act(self, key: jax.Array):
+        """Warm-up: uniform actions; their pre-tanh value and density in action space."""
+        action = jax.random.uniform(key, (self.action_size,), minval=-1.0, maxval=1.0)
+        raw = jnp.arctanh(jnp.clip(action, -1.0 + 1e-6, 1.0 - 1e-6))
+        return action, {"raw_action": raw, "log_prob": jnp.float32(-self.action_size * jnp.log(2.0))}
+
+    def act(self, state: AgentState, norm: Normalizer, obs: jax.Array, key: jax.Array, step: jax.Array):
+        del step
+        action, raw, log_prob = self.sample(state.params.policy, norm(obs), key)
+        return action, {"raw_action": raw, "log_prob": log_prob}
+
+    def eval_act(self, state: AgentState, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """SAC: the stochastic policy; DDPG: the mean (as the authors evaluated)."""
+        if self.sac:
+            return self.sample(state.params.policy, norm(obs), key)[0]
+        return jnp.tanh(self.policy_net.apply(state.params.policy, norm(obs)))
+
+    def _target_action(self, params: Params, nobs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Action and entropy bonus of the policy that targets evaluate."""
+        if self.sac:
+            a, _, logp = self.sample(params.policy, nobs, key)
+            return a, -self.alpha(params) * logp
+        return jnp.tanh(self.policy_net.apply(params.target_policy, nobs)), jnp.zeros(nobs.shape[:-1])
+
+    def _value(self, params: Params, critic: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """``V(s) = min_i Q_i(s, a) - alpha log pi(a|s)``, one action sample (``eq:n_step_q``)."""
+        nobs = norm(obs)
+        a, ent = self._target_action(params, nobs, key)
+        return self.critic_net.apply(critic, nobs, a).min(-1) + ent
+
+    # ----- critic targets -----------------------------------------------------------------
+    def _critic_target(self, params: Params, model_params: Any, norm: Normalizer, batch: Any, key: jax.Array):
+        """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance."""
+        B = batch["reward"].shape[0]
+        if self.expansion == "retrace":
+            return self._retrace_target(params, norm, batch, key), jnp.zeros(B)
+        if self.expansion != "critic":  # plain SAC/DDPG target, eq:max_ent_critic_loss
+            v = self._value(params, params.target_critic, norm, batch["next_obs"], key)
+            y = jax.vmap(estimators.n_step_return, (0, 0, 0, 0, None))(
+                batch["reward"][:, None], jnp.zeros((B, 1)), batch["terminated"][:, None], v, self.gamma)
+            return y, jnp.zeros(B)
+        # Critic expansion, eq:h_step_critic_loss: H model steps from the real s_1.
+        k_start, k_roll = jax.random.split(key)
+        starts = jax.vmap(self.model.start)(batch.get("next_snapshot"), batch["next_obs"],
+                                            jax.random.split(k_start, B))
+        policy = lambda obs, k: self._target_action(params, norm(obs), k)  # noqa: E731
+
+        def one(start, obs0, r0, d0, k):
+            def particle(kp):
+                k_ro, k_v = jax.random.split(kp)
+                ro = rollout(self.model, model_params, start, obs0, policy, self.horizon, k_ro, done=d0)
+                boot = self._value(params, params.target_critic, norm, ro.obs[-1], k_v)
+                return estimators.n_step_return(
+                    jnp.concatenate([r0[None], ro.rewards]),
+                    jnp.concatenate([jnp.zeros((1,)), ro.entropies]),
+                    jnp.concatenate([d0[None], ro.terminated]), boot, self.gamma)
+            ys = jax.vmap(particle)(jax.random.split(k, self.particles))
+            return ys.mean(), ys.var()
+
+        y, pvar = jax.vmap(one)(starts, batch["next_obs"], batch["reward"], batch["terminated"],
+                                jax.random.split(k_roll, B))
+        return y, pvar
+
+    def _retrace_target(self, params: Params, norm: Normalizer, w: Any, key: jax.Array) -> jax.Array:
+        """Retrace over replayed windows ``[B, H+1]`` (eq:n_step_retrace)."""
+        obs_t = norm(w["obs"][:, 1:])  # s_1..s_H
+        q = self.critic_net.apply(params.target_critic, obs_t, w["action"][:, 1:]).min(-1)
+        v = self._value(params, params.target_critic, norm, w["next_obs"], key)  # V(s_1..s_{H+1})
+        pi_params = params.policy if self.sac else params.target_policy
+        mean, std = self._dist(pi_params, obs_t)
+        log_pi = tanh_log_prob(mean, std, w["raw_action"][:, 1:])
+        traces = jnp.exp(jnp.minimum(0.0, log_pi - w["log_prob"][:, 1:]))
+        return jax.vmap(estimators.retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
+            w["reward"], q, v, traces, w["terminated"], w["truncated"], self.gamma, self.hp.retrace_lambda)
+
+    # ----- actor objective ----------------------------------------------------------------
+    def _actor_policy(self, policy_params: Any, alpha: jax.Array, norm: Normalizer):
+        """The differentiable policy of the actor objective: (action, entropy bonus)."""
+        if self.sac:
+            def act(obs, k):
+                a, _, logp = self.sample(policy_params, norm(obs), k)
+                return a, -alpha * logp
+        else:
+            def act(obs, k):
+                del k
+                return jnp.tanh(self.policy_net.apply(policy_params, norm(obs))), jnp.zeros(())
+        return act
+
+    def _actor_loss(self, policy_params: Any, params: Params, model_params: Any, norm: Normalizer,
+                    batch: Any, key: jax.Array) -> jax.Array:
+        """Minus the actor objective ``Q^H(s, a) - alpha log pi(a|s)``, ``a ~ pi`` reparameterised.
+
+        tex ``eq:max_ent_actor_loss`` (H = 0) and ``eq:h_step_actor_loss`` (actor expansion): the
+        gradient flows through ``H`` model steps from the replayed ``s_0`` (through the physics
+        for the oracle), with the online critic at ``s_H``; as in the authors' code the expanded
+        objective is divided by ``H + 1``. DDPG: deterministic ``a = mu(s)``, no entropy.
+        """
+        act = self._actor_policy(policy_params, self.alpha(params), norm)
+
+        def value(obs, k):  # Q(s, a) - alpha log pi(a|s), a ~ pi(s)
+            a, ent = act(obs, k)
+            return self.critic_net.apply(params.critic, norm(obs), a).min(-1) + ent
+
+        B = batch["obs"].shape[0]
+        k_start, k_roll = jax.random.split(key)
+        if self.expansion != "actor":
+            return -jax.vmap(value)(batch["obs"], jax.random.split(k_roll, B)).mean()
+
+        starts = jax.vmap(self.model.start)(batch.get("snapshot"), batch["obs"], jax.random.split(k_start, B))
+
+        def one(start, obs0, k):
+            def particle(kp):
+                k_ro, k_v = jax.random.split(kp)
+                ro = rollout(self.model, model_params, start, obs0, act, self.horizon, k_ro)
+                return estimators.n_step_return(ro.rewards, ro.entropies, ro.terminated,
+                                                value(ro.obs[-1], k_v), self.gamma)
+            return jax.vmap(particle)(jax.random.split(k, self.particles)).mean()
+
+        objective = jax.vmap(one)(starts, batch["obs"], jax.random.split(k_roll, B))
+        return -objective.mean() / (self.horizon + 1)
+
+    # ----- one gradient update ------------------------------------------------------------
+    def update(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array, step: jax.Array):
+        """Temperature, critic, actor and target updates on one minibatch (one per transition)."""
+        del step
+        k_batch, k_alpha, k_target, k_actor = jax.random.split(key, 4)
+        B = self.config.batch_size
+        windows = rb.sample_windows(replay, k_batch, B, self.window)
+        batch = jax.tree_util.tree_map(lambda x: x[:, 0], windows)
+        p = state.params
+        metrics = {}
+
+        # Temperature (SAC), brax form: alpha * (-log pi - target entropy), log pi stopped.
+        if self.sac:
+            _, _, logp = self.sample(p.policy, norm(batch["obs"]), k_alpha)
+
+            def alpha_loss_fn(log_alpha):
+                return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-logp - self.target_entropy))
+
+            alpha_loss, g = jax.value_and_grad(alpha_loss_fn)(p.log_alpha)
+            upd, alpha_opt = self.alpha_tx.update(g, state.alpha_opt)
+            p = p.replace(log_alpha=optax.apply_updates(p.log_alpha, upd))
+            metrics.update(alpha_loss=alpha_loss, alpha=self.alpha(p))
+        else:
+            alpha_opt = state.alpha_opt
+
+        # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss; the target carries no gradient.
+        target_in = windows if self.expansion == "retrace" else batch
+        y, pvar = self._critic_target(p, state.model_params, norm, target_in, k_target)
+        y = jax.lax.stop_gradient(y)
+
+        def critic_loss_fn(critic):
+            q = self.critic_net.apply(critic, norm(batch["obs"]), batch["action"])
+            return 0.5 * jnp.mean(jnp.square(q - y[:, None]))
+
+        critic_loss, cg = jax.value_and_grad(critic_loss_fn)(p.critic)
+        upd, critic_opt = self.critic_tx.update(cg, state.critic_opt)
+        p = p.replace(critic=optax.apply_updates(p.critic, upd))
+
+        # Actor.
+        actor_loss, ag = jax.value_and_grad(self._actor_loss)(p.policy, p, state.model_params, norm, batch, k_actor)
+        upd, policy_opt = self.policy_tx.update(ag, state.policy_opt)
+        p = p.replace(policy=optax.apply_updates(p.policy, upd))
+
+        # Targets (DDPG: both networks, same tau).
+        p = p.replace(target_critic=soft_update(p.target_critic, p.critic, self.hp.tau))
+        if not self.sac:
+            p = p.replace(target_policy=soft_update(p.target_policy, p.policy, self.hp.tau))
+
+        metrics.update(critic_loss=critic_loss, actor_loss=actor_loss, target_mean=y.mean(), target_var=y.var(),
+                       target_particle_var=pvar.mean())
+        metrics.update({f"critic_grad_{k}": v for k, v in grad_stats(cg).items()})
+        metrics.update({f"actor_grad_{k}": v for k, v in grad_stats(ag).items()})
+        new = state.replace(params=p, policy_opt=policy_opt, critic_opt=critic_opt, alpha_opt=alpha_opt)
+        return new, metrics

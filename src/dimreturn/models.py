@@ -1,0 +1,87 @@
+"""Dynamics models behind one protocol, and the one rollout that every expansion uses.
+
+A model turns a replay entry into a rollout state (:meth:`start`) and steps it
+(:meth:`step`), returning the next state, observation, reward and termination. The
+**oracle** restarts the simulator from the stored snapshot, so its rollouts are the true
+dynamics (and differentiable: actor expansion back-propagates through the physics). The
+**ensemble** (``dimreturn.ensemble``) predicts from observations alone.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Protocol
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dimreturn.envs.base import Env, tree_where
+
+# policy(obs, key) -> (action given to the model, entropy bonus -alpha log pi(a|obs))
+RolloutPolicy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+class DynamicsModel(Protocol):
+    needs_snapshots: bool
+
+    def start(self, snapshot: Any, obs: jax.Array, key: jax.Array) -> Any: ...
+
+    def step(self, params: Any, state: Any, action: jax.Array, key: jax.Array
+             ) -> tuple[Any, jax.Array, jax.Array, jax.Array]: ...
+
+
+class Oracle:
+    """The simulator itself, restarted from replay snapshots (auto-reset off)."""
+
+    needs_snapshots = True
+
+    def __init__(self, env: Env):
+        self.env = env
+
+    def start(self, snapshot: Any, obs: jax.Array, key: jax.Array) -> Any:
+        # Fresh simulator randomness per rollout (stochastic MinAtar games): each particle
+        # samples its own future, as the true dynamics would.
+        return self.env.restore(snapshot).replace(key=key)
+
+    def step(self, params: Any, state: Any, action: jax.Array, key: jax.Array):
+        del params, key
+        nxt = self.env.step(state, action)
+        return nxt, nxt.obs, nxt.reward, nxt.terminated
+
+
+@struct.dataclass
+class Rollout:
+    """``horizon`` model steps: rewards, entropies and terminations of steps ``0..H-1``."""
+
+    rewards: jax.Array  # [H]
+    entropies: jax.Array  # [H]
+    terminated: jax.Array  # [H] bool
+    obs: jax.Array  # [H+1, ...] observations s_0..s_H
+    last_state: Any
+
+
+def rollout(model: DynamicsModel, params: Any, state: Any, obs: jax.Array, policy: RolloutPolicy,
+            horizon: int, key: jax.Array, done: jax.Array | bool = False) -> Rollout:
+    """Roll ``policy`` through ``model`` for ``horizon`` steps from one start.
+
+    After a termination the state is frozen (``jnp.where``), so the simulator never runs more
+    than one step past a terminal state and no NaN from beyond it reaches values or gradients.
+    ``done`` marks a start that is itself terminal (its rollout is frozen from the outset).
+    """
+
+    def body(carry, k):
+        state, obs, done = carry
+        k_pi, k_model = jax.random.split(k)
+        action, entropy = policy(obs, k_pi)
+        nstate, nobs, reward, term = model.step(params, state, action, k_model)
+        nstate = tree_where(done, state, nstate)
+        nobs = jnp.where(done, obs, nobs)
+        reward = jnp.where(done, 0.0, reward)
+        entropy = jnp.where(done, 0.0, entropy)
+        term = done | term
+        return (nstate, nobs, term), (reward, entropy, term, nobs)
+
+    init = (state, obs, jnp.asarray(done, bool))
+    (last_state, _, _), (rewards, entropies, terms, next_obs) = jax.lax.scan(
+        body, init, jax.random.split(key, horizon))
+    return Rollout(rewards, entropies, terms, jnp.concatenate([obs[None], next_obs]), last_state)

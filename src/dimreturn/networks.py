@@ -1,0 +1,101 @@
+"""Networks as data, and the running observation normaliser.
+
+Policy and critic follow the paper's appendix (two hidden layers of 256 ReLU units; the policy
+outputs a mean and a per-dimension standard deviation of a Gaussian squashed by tanh; the
+critic is a twin Q). Networks see normalised observations.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+MIN_STD = 1e-3  # as brax's NormalTanhDistribution: keeps log-probs finite
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        return nn.Dense(self.out)(x)
+
+
+class GaussianPolicy(nn.Module):
+    """Mean and softplus standard deviation of the pre-tanh Gaussian."""
+
+    hidden: Sequence[int]
+    action_size: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden, 2 * self.action_size)(obs)
+        mean, raw_std = jnp.split(out, 2, axis=-1)
+        return mean, nn.softplus(raw_std) + MIN_STD
+
+
+class TwinQ(nn.Module):
+    """Two independent Q networks on ``[obs, action]``; returns ``[..., 2]``."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        qs = [MLP(self.hidden, 1, name=f"q{i}")(x)[..., 0] for i in range(2)]
+        return jnp.stack(qs, axis=-1)
+
+
+def tanh_gaussian(mean: jax.Array, std: jax.Array) -> distrax.Distribution:
+    """The squashed policy distribution over actions in (-1, 1)."""
+    return distrax.Transformed(distrax.MultivariateNormalDiag(mean, std), distrax.Block(distrax.Tanh(), 1))
+
+
+def tanh_log_prob(mean: jax.Array, std: jax.Array, raw_action: jax.Array) -> jax.Array:
+    """``log pi(tanh(u))`` from the pre-tanh sample ``u``.
+
+    Working from ``u`` instead of ``arctanh(a)`` keeps saturated actions finite (``arctanh(1)``
+    is inf in float32: the defect of the authors' code). The Jacobian term is distrax's
+    numerically stable ``log(1 - tanh(u)^2)``.
+    """
+    base = distrax.MultivariateNormalDiag(mean, std).log_prob(raw_action)
+    return base - distrax.Block(distrax.Tanh(), 1).forward_log_det_jacobian(raw_action)
+
+
+@struct.dataclass
+class Normalizer:
+    """Running mean and variance of observations (parallel-axis update, Chan et al.)."""
+
+    count: jax.Array
+    mean: jax.Array
+    m2: jax.Array
+
+    @classmethod
+    def create(cls, shape: Sequence[int]) -> "Normalizer":
+        return cls(jnp.zeros(()), jnp.zeros(shape), jnp.zeros(shape))
+
+    def update(self, batch: jax.Array) -> "Normalizer":
+        n = batch.shape[0]
+        b_mean = batch.mean(0)
+        b_m2 = ((batch - b_mean) ** 2).sum(0)
+        count = self.count + n
+        delta = b_mean - self.mean
+        mean = self.mean + delta * n / count
+        m2 = self.m2 + b_m2 + delta**2 * self.count * n / count
+        return Normalizer(count, mean, m2)
+
+    @property
+    def std(self) -> jax.Array:
+        var = jnp.where(self.count > 1, self.m2 / jnp.maximum(self.count, 1.0), 1.0)
+        return jnp.sqrt(jnp.maximum(var, 1e-12)) + 1e-6
+
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return (obs - self.mean) / self.std

@@ -1,0 +1,306 @@
+"""One compiled program per config: warm-up, collection, replay, updates, evaluation.
+
+``make_train(config)`` builds everything static (env, model, agent) and returns a
+:class:`Train` whose ``program(keys)`` is a pure function of one PRNG key per seed. All seeds
+are ``vmap``-ped into the same program; the loop over log intervals is a ``lax.scan`` whose
+body is the vmapped per-seed interval, so a host callback outside the vmap reports progress
+once per interval (never per step).
+
+Per interval and seed: ``steps_per_interval`` vectorised env steps, each followed by
+``num_envs * updates_per_step`` gradient updates (one per collected transition), then an
+evaluation. A seed whose loss, gradient or parameters become non-finite is frozen from that
+update on and recorded as terminated at that step; the other seeds run on.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from flax import struct
+
+from dimreturn import envs, replay as rb
+from dimreturn.config import Config
+from dimreturn.envs.base import Env, EnvState, tree_where
+from dimreturn.models import Oracle
+from dimreturn.networks import Normalizer
+from dimreturn.records import CONTINUOUS_METRICS, DIVERGENCE_REASONS, DQN_METRICS, RunResult, SeedFate
+from dimreturn.train_utils import all_finite
+
+# Reason codes stored in the carry (0 = alive).
+_REASON = {1: DIVERGENCE_REASONS[0], 2: DIVERGENCE_REASONS[1], 3: DIVERGENCE_REASONS[2]}
+
+
+@struct.dataclass
+class RunnerState:
+    agent: Any
+    norm: Normalizer
+    replay: rb.Replay
+    env_state: EnvState  # [num_envs]
+    ep_return: jax.Array  # [num_envs] return of the running training episodes
+    key: jax.Array
+    step: jax.Array  # int32 transitions collected
+    reason: jax.Array  # int32, 0 while alive
+    terminated_at: jax.Array  # int32 step of the first non-finite update, -1 while alive
+
+
+@dataclass(frozen=True)
+class Schedule:
+    warmup_steps: int  # vectorised env steps with the uniform policy
+    steps_per_interval: int  # vectorised env steps per log interval
+    updates_per_step: int  # gradient updates per vectorised env step
+    num_intervals: int
+
+    def interval_end(self, i: int, num_envs: int) -> int:
+        return (self.warmup_steps + (i + 1) * self.steps_per_interval) * num_envs
+
+
+def schedule(config: Config) -> Schedule:
+    n = config.num_envs
+    warmup = math.ceil(config.min_replay / n)
+    per = max(1, (config.total_steps - warmup * n) // (n * config.num_evals))
+    ups = n * (config.continuous or config.dqn).updates_per_step
+    return Schedule(warmup, per, ups, config.num_evals)
+
+
+def make_model(config: Config, env: Env):
+    if config.model is None:
+        # Retrace and the plain agents need no model.
+        return None
+    if config.model == "oracle":
+        return Oracle(env)
+    from dimreturn.ensemble import Ensemble  # the learned model
+
+    return Ensemble(config, env)
+
+
+def make_agent(config: Config, env: Env, model):
+    if config.agent == "dqn":
+        from dimreturn.dqn import DQNAgent
+
+        return DQNAgent(config, env, model)
+    from dimreturn.continuous import ContinuousAgent
+
+    return ContinuousAgent(config, env, model)
+
+
+class Train:
+    """The compiled training program of one config (all its seeds)."""
+
+    def __init__(self, config: Config, env: Env | None = None):
+        self.config = config
+        self.env = env or envs.make(config.env, action_repeat=config.action_repeat,
+                                    episode_length=config.episode_length)
+        self.model = make_model(config, self.env)
+        self.agent = make_agent(config, self.env, self.model)
+        self.schedule = schedule(config)
+        self.capacity = max(1, config.max_replay // config.num_envs)
+        self._callback: Callable[[int, np.ndarray, np.ndarray], None] | None = None
+
+    # ----- pieces of one seed ---------------------------------------------------------------
+    def _row(self, state: EnvState, action, extras, nxt: EnvState) -> dict:
+        row = dict(obs=state.obs, action=action, reward=nxt.reward, next_obs=nxt.obs,
+                   terminated=nxt.terminated, truncated=nxt.truncated, **extras)
+        fields = getattr(self.agent, "replay_fields", {})
+        if fields.get("snapshot"):
+            row["snapshot"] = jax.vmap(self.env.snapshot)(state)
+        if fields.get("next_snapshot"):
+            row["next_snapshot"] = jax.vmap(self.env.snapshot)(nxt)
+        return row
+
+    def _env_step(self, rs: RunnerState, action, extras, key) -> tuple[RunnerState, dict, jax.Array, jax.Array]:
+        """Step all envs, build the replay row, reset finished episodes."""
+        n = self.config.num_envs
+        nxt = jax.vmap(self.env.step)(rs.env_state, action)
+        row = self._row(rs.env_state, action, extras, nxt)
+        done = nxt.terminated | nxt.truncated
+        fresh = jax.vmap(self.env.reset)(jax.random.split(key, n))
+        env_state = jax.vmap(tree_where)(done, fresh, nxt)
+        ep_return = rs.ep_return + nxt.reward
+        finished = jnp.where(done, ep_return, 0.0)
+        rs = rs.replace(env_state=env_state, ep_return=jnp.where(done, 0.0, ep_return),
+                        replay=rb.add(rs.replay, row), norm=rs.norm.update(row["obs"]),
+                        step=rs.step + n)
+        return rs, row, finished.sum(), done.sum()
+
+    def init(self, key: jax.Array) -> RunnerState:
+        k_agent, k_env, k_row, key = jax.random.split(key, 4)
+        n = self.config.num_envs
+        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, n))
+        agent = self.agent.init(k_agent, self.env.obs_shape)
+        action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k_row, n))
+        example = self._row(env_state, action, extras, jax.vmap(self.env.step)(env_state, action))
+        return RunnerState(
+            agent=agent, norm=Normalizer.create(self.env.obs_shape),
+            replay=rb.init(example, self.capacity), env_state=env_state,
+            ep_return=jnp.zeros(n), key=key, step=jnp.int32(0),
+            reason=jnp.int32(0), terminated_at=jnp.int32(-1))
+
+    def warmup(self, rs: RunnerState) -> RunnerState:
+        """``min_replay`` transitions with the uniform policy; the learned model pre-trains on them."""
+        n = self.config.num_envs
+
+        def body(rs, _):
+            key, k_act, k_reset = jax.random.split(rs.key, 3)
+            action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k_act, n))
+            rs, _, _, _ = self._env_step(rs.replace(key=key), action, extras, k_reset)
+            return rs, None
+
+        rs, _ = jax.lax.scan(body, rs, None, length=self.schedule.warmup_steps)
+        if hasattr(self.agent, "pretrain"):
+            key, k = jax.random.split(rs.key)
+            rs = rs.replace(agent=self.agent.pretrain(rs.agent, rs.norm, rs.replay, k), key=key)
+        return rs
+
+    def _update(self, rs: RunnerState, key: jax.Array):
+        """One gradient update with divergence detection: a non-finite seed is frozen."""
+        new, metrics = self.agent.update(rs.agent, rs.norm, rs.replay, key, rs.step)
+        loss_ok = all_finite([v for k, v in metrics.items() if k.endswith("_loss")])
+        grad_ok = all_finite([v for k, v in metrics.items() if "_grad_" in k])
+        param_ok = all_finite(new)
+        reason = jnp.where(~loss_ok, 1, jnp.where(~grad_ok, 2, jnp.where(~param_ok, 3, 0)))
+        alive = rs.reason == 0
+        fail = alive & (reason > 0)
+        keep = alive & (reason == 0)
+        agent = tree_where(keep, new, rs.agent)
+        rs = rs.replace(agent=agent, reason=jnp.where(fail, reason, rs.reason),
+                        terminated_at=jnp.where(fail, rs.step, rs.terminated_at))
+        return rs, metrics, keep
+
+    def evaluate(self, rs: RunnerState, key: jax.Array) -> jax.Array:
+        """Mean undiscounted return of ``eval_envs`` full episodes (stochastic SAC, mean DDPG)."""
+        m = self.config.eval_envs
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(self.env.reset)(jax.random.split(k_reset, m))
+
+        def body(carry, k):
+            state, ret, done = carry
+            keys = jax.random.split(k, m)
+            action = jax.vmap(lambda o, kk: self.agent.eval_act(rs.agent, rs.norm, o, kk))(state.obs, keys)
+            nxt = jax.vmap(self.env.step)(state, action)
+            ret = ret + jnp.where(done, 0.0, nxt.reward)
+            nxt = jax.vmap(tree_where)(done, state, nxt)  # finished episodes stay put
+            return (nxt, ret, done | nxt.terminated | nxt.truncated), None
+
+        (_, ret, _), _ = jax.lax.scan(body, (state, jnp.zeros(m), jnp.zeros(m, bool)),
+                                      jax.random.split(k_act, self.env.episode_steps))
+        return ret.mean()
+
+    def interval(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        """One log interval of one seed: collect + update, then evaluate; metrics averaged."""
+        n = self.config.num_envs
+        sch = self.schedule
+
+        def update_body(carry, k):
+            rs, acc, count = carry
+            rs, metrics, ok = self._update(rs, k)
+            acc = jax.tree_util.tree_map(lambda a, x: a + jnp.where(ok, x, 0.0), acc, metrics)
+            return (rs, acc, count + ok), None
+
+        def step_body(carry, _):
+            rs, acc, count, ret_sum, ep_count = carry
+            key, k_act, k_reset, k_upd = jax.random.split(rs.key, 4)
+            action, extras = jax.vmap(lambda o, kk: self.agent.act(rs.agent, rs.norm, o, kk, rs.step))(
+                rs.env_state.obs, jax.random.split(k_act, n))
+            rs, _, finished, done = self._env_step(rs.replace(key=key), action, extras, k_reset)
+            (rs, acc, count), _ = jax.lax.scan(update_body, (rs, acc, count),
+                                               jax.random.split(k_upd, sch.updates_per_step))
+            return (rs, acc, count, ret_sum + finished, ep_count + done), None
+
+        zero = jax.tree_util.tree_map(jnp.zeros_like, self._metric_template(rs))
+        init = (rs, zero, jnp.zeros(()), jnp.zeros(()), jnp.zeros(()))
+        (rs, acc, count, ret_sum, ep_count), _ = jax.lax.scan(step_body, init, None, length=sch.steps_per_interval)
+        metrics = jax.tree_util.tree_map(lambda a: a / jnp.maximum(count, 1.0), acc)
+        metrics = {k: jnp.where(count > 0, v, jnp.nan) for k, v in metrics.items()}
+        key, k_eval = jax.random.split(rs.key)
+        rs = rs.replace(key=key)
+        metrics["eval_return"] = self.evaluate(rs, k_eval)
+        metrics["train_return"] = jnp.where(ep_count > 0, ret_sum / jnp.maximum(ep_count, 1.0), jnp.nan)
+        if hasattr(self.agent, "interval_metrics"):
+            key, k = jax.random.split(rs.key)
+            rs = rs.replace(key=key)
+            metrics.update(self.agent.interval_metrics(rs.agent, rs.norm, rs.replay, k))
+        metrics["step"] = rs.step
+        return rs, metrics
+
+    def _metric_template(self, rs: RunnerState) -> dict:
+        _, metrics = jax.eval_shape(lambda r: self.agent.update(r.agent, r.norm, r.replay, r.key, r.step), rs)
+        return {k: jnp.zeros(v.shape, v.dtype) for k, v in metrics.items()}
+
+    # ----- the whole program ---------------------------------------------------------------
+    def program(self, keys: jax.Array) -> tuple[RunnerState, dict]:
+        """All seeds, start to end. ``keys``: ``[seeds, 2]``. Returns final states and metrics
+        ``{name: [num_intervals, seeds]}``."""
+        rs = jax.vmap(self.init)(keys)
+        rs = jax.vmap(self.warmup)(rs)
+
+        def body(rs, i):
+            rs, metrics = jax.vmap(self.interval)(rs)
+            if self._callback is not None:
+                jax.debug.callback(self._callback, i, metrics["step"], metrics["eval_return"], ordered=True)
+            return rs, metrics
+
+        return jax.lax.scan(body, rs, jnp.arange(self.schedule.num_intervals))
+
+    def run(self, seed_offset: int = 0, progress: bool = True) -> RunResult:
+        """Compile, run and collect a :class:`RunResult` (compile and run time measured apart)."""
+        cfg = self.config
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed_offset, seed_offset + cfg.seeds))
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=cfg.total_steps, desc=f"{cfg.env} {cfg.method} H={cfg.horizon}",
+                       unit="step", leave=False, dynamic_ncols=True)
+
+            def callback(i, steps, returns):
+                bar.n = int(np.max(steps))
+                bar.set_postfix(eval_return=f"{np.nanmean(returns):.1f}")
+                bar.refresh()
+
+            self._callback = callback
+        t0 = time.perf_counter()
+        compiled = jax.jit(self.program).lower(keys).compile()
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        final, metrics = compiled(keys)
+        metrics = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(metrics))
+        run_s = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+        self._callback = None
+        return self.collect(final, metrics, compile_s, run_s, seed_offset)
+
+    def collect(self, final: RunnerState, metrics: dict, compile_s: float, run_s: float,
+                seed_offset: int = 0) -> RunResult:
+        reason = np.asarray(final.reason)
+        term = np.asarray(final.terminated_at)
+        seeds, frames = [], []
+        for s in range(self.config.seeds):
+            seed = seed_offset + s
+            df = pd.DataFrame({k: v[:, s] for k, v in metrics.items()})
+            df.insert(0, "seed", seed)
+            if reason[s]:
+                seeds.append(SeedFate(seed, "diverged", int(term[s]), _REASON[int(reason[s])]))
+                df = df[df["step"] <= term[s]]
+            else:
+                seeds.append(SeedFate(seed))
+            frames.append(df)
+        table = pd.concat(frames, ignore_index=True)
+        table["step"] = table["step"].astype(np.int64)
+        family = DQN_METRICS if self.config.discrete else CONTINUOUS_METRICS
+        for col in family:  # metrics that do not apply (e.g. alpha for DDPG) are NaN columns
+            if col not in table:
+                table[col] = np.nan
+        return RunResult(self.config, table, seeds, compile_s, run_s)
+
+
+def run(config: Config, progress: bool = True, seed_offset: int = 0) -> RunResult:
+    """Train ``config`` (all its seeds in one program) and return its record."""
+    return Train(config).run(seed_offset=seed_offset, progress=progress)
