@@ -20,7 +20,7 @@ class LinearEnv(Env):
 
     def __init__(self, dim=3, action_size=2, action_repeat=1, episode_steps=50, limit=3.0, seed=0):
         k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
-        self.A = jnp.eye(dim) + 0.1 * jax.random.normal(k1, (dim, dim))
+        self.A = 0.9 * jnp.eye(dim) + 0.05 * jax.random.normal(k1, (dim, dim))  # stable
         self.B = 0.5 * jax.random.normal(k2, (dim, action_size))
         self.obs_shape = (dim,)
         self.action_size = action_size

@@ -181,6 +181,14 @@ class ContinuousAgent:
         return jax.vmap(estimators.retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
             w["reward"], q, v, traces, w["terminated"], w["truncated"], self.gamma, self.hp.retrace_lambda)
 
+    def _critic_loss(self, critic: Any, params: Params, model_params: Any, norm: Normalizer, batch: Any,
+                     key: jax.Array):
+        """``0.5 E[(Q_i(s, a) - y)^2]`` over both heads; the target ``y`` carries no gradient."""
+        y, pvar = jax.lax.stop_gradient(self._critic_target(params, model_params, norm, batch, key))
+        first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if self.expansion == "retrace" else batch
+        q = self.critic_net.apply(critic, norm(first["obs"]), first["action"])
+        return 0.5 * jnp.mean(jnp.square(q - y[:, None])), (y, pvar)
+
     # ----- actor objective ----------------------------------------------------------------
     def _actor_policy(self, policy_params: Any, alpha: jax.Array, norm: Normalizer):
         """The differentiable policy of the actor objective: (action, entropy bonus)."""
@@ -252,16 +260,10 @@ class ContinuousAgent:
         else:
             alpha_opt = state.alpha_opt
 
-        # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss; the target carries no gradient.
+        # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss.
         target_in = windows if self.expansion == "retrace" else batch
-        y, pvar = self._critic_target(p, state.model_params, norm, target_in, k_target)
-        y = jax.lax.stop_gradient(y)
-
-        def critic_loss_fn(critic):
-            q = self.critic_net.apply(critic, norm(batch["obs"]), batch["action"])
-            return 0.5 * jnp.mean(jnp.square(q - y[:, None]))
-
-        critic_loss, cg = jax.value_and_grad(critic_loss_fn)(p.critic)
+        (critic_loss, (y, pvar)), cg = jax.value_and_grad(self._critic_loss, has_aux=True)(
+            p.critic, p, state.model_params, norm, target_in, k_target)
         upd, critic_opt = self.critic_tx.update(cg, state.critic_opt)
         p = p.replace(critic=optax.apply_updates(p.critic, upd))
 

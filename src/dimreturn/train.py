@@ -33,6 +33,9 @@ from dimreturn.networks import Normalizer
 from dimreturn.records import CONTINUOUS_METRICS, DIVERGENCE_REASONS, DQN_METRICS, RunResult, SeedFate
 from dimreturn.train_utils import all_finite
 
+#: Name of the vmapped seed axis (``jax.lax.axis_index(SEED_AXIS)`` is the seed's position).
+SEED_AXIS = "seed"
+
 # Reason codes stored in the carry (0 = alive).
 _REASON = {1: DIVERGENCE_REASONS[0], 2: DIVERGENCE_REASONS[1], 3: DIVERGENCE_REASONS[2]}
 
@@ -237,11 +240,11 @@ class Train:
     def program(self, keys: jax.Array) -> tuple[RunnerState, dict]:
         """All seeds, start to end. ``keys``: ``[seeds, 2]``. Returns final states and metrics
         ``{name: [num_intervals, seeds]}``."""
-        rs = jax.vmap(self.init)(keys)
-        rs = jax.vmap(self.warmup)(rs)
+        rs = jax.vmap(self.init, axis_name=SEED_AXIS)(keys)
+        rs = jax.vmap(self.warmup, axis_name=SEED_AXIS)(rs)
 
         def body(rs, i):
-            rs, metrics = jax.vmap(self.interval)(rs)
+            rs, metrics = jax.vmap(self.interval, axis_name=SEED_AXIS)(rs)
             if self._callback is not None:
                 jax.debug.callback(self._callback, i, metrics["step"], metrics["eval_return"], ordered=True)
             return rs, metrics

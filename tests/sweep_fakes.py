@@ -1,0 +1,83 @@
+"""Stand-ins for ``dimreturn.train.run`` in the store and sweep tests: no JAX, fast, picklable.
+
+:class:`FakeRun` returns a well-formed :class:`RunResult` and leaves marker files
+(``<key>.<pid>.<n>.start`` / ``.end``) so a test counts how often each config really ran, even
+across processes that were killed.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dimreturn.config import Config
+from dimreturn.records import RunResult, SeedFate
+
+
+def fake_result(config: Config, diverge_seed: int | None = None) -> RunResult:
+    """Curves with the columns records.py promises: ``num_evals`` rows per seed."""
+    steps = np.linspace(config.min_replay, config.total_steps, config.num_evals).astype(np.int64)
+    rows = []
+    for seed in range(config.seeds):
+        for i, step in enumerate(steps):
+            rows.append(dict(seed=seed, step=int(step), eval_return=float(i + seed + config.horizon),
+                             critic_loss=1.0 / (i + 1), target_var=0.1 * config.horizon))
+    metrics = pd.DataFrame(rows).astype({"seed": "int64", "step": "int64"})
+    fates = [SeedFate(seed) for seed in range(config.seeds)]
+    if diverge_seed is not None:
+        fates[diverge_seed] = SeedFate(diverge_seed, "diverged", int(steps[-1]), "non-finite loss")
+    return RunResult(config, metrics, fates, compile_s=0.5, run_s=1.0)
+
+
+def quick_run(config: Config, progress: bool = True) -> RunResult:
+    return fake_result(config)
+
+
+def markers(folder: Path, key: str, phase: str) -> list[Path]:
+    return sorted(Path(folder).glob(f"{key}.*.{phase}"))
+
+
+@dataclass
+class FakeRun:
+    """A picklable run function.
+
+    ``fail_envs`` / ``fail_horizons``: configs there raise. ``block_at``: the n-th run started in
+    ``folder`` (1-based, counted over all processes) blocks until killed or interrupted; later
+    starts (a rerun of the same config) go through.
+    ``seconds``: how long each run takes. ``diverge_horizon``: seed 0 of runs at that horizon
+    diverges. ``die_horizons``: the process running such a config kills itself (SIGKILL).
+    """
+
+    folder: str
+    seconds: float = 0.0
+    fail_envs: tuple[str, ...] = ()
+    fail_horizons: tuple[int, ...] = ()
+    block_at: int | None = None
+    diverge_horizon: int | None = None
+    die_horizons: tuple[int, ...] = ()
+
+    def __call__(self, config: Config, progress: bool = True) -> RunResult:
+        folder = Path(self.folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        tag = f"{config.key}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+        (folder / f"{tag}.start").touch()
+        if self.block_at is not None and len(list(folder.glob("*.start"))) == self.block_at:
+            (folder / "blocked").touch()
+            while True:  # until the test kills this process
+                time.sleep(3600)
+        if config.horizon in self.die_horizons:
+            os.kill(os.getpid(), signal.SIGKILL)
+        if self.seconds:
+            time.sleep(self.seconds)
+        if config.env in self.fail_envs or config.horizon in self.fail_horizons:
+            raise RuntimeError(f"fake failure of {config.method} on {config.env} at H={config.horizon}")
+        result = fake_result(config, diverge_seed=0 if config.horizon == self.diverge_horizon else None)
+        (folder / f"{tag}.end").touch()
+        return result

@@ -1,0 +1,136 @@
+"""SAC/DDPG targets and objectives against independent computations on a toy linear system."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dimreturn import replay as rb
+from dimreturn.config import Config
+from dimreturn.train import SEED_AXIS, Train
+from toy import LinearEnv
+
+
+def warm(config, env=None):
+    """A Train and one seed's runner state after warm-up (replay filled, normaliser set)."""
+    tr = Train(config, env=env or LinearEnv())
+    rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(3))
+    return tr, rs
+
+
+def batch_of(tr, rs, key, size=8):
+    return jax.tree_util.tree_map(lambda x: x[:, 0], rb.sample_windows(rs.replay, key, size, 1))
+
+
+@pytest.mark.parametrize("expansion,horizon", [("none", 0), ("critic", 2), ("retrace", 2)])
+def test_critic_targets_carry_no_gradient(expansion, horizon):
+    """With the target critic tied to the critic, the gradient equals that of a constant target."""
+    cfg = Config("inverted_pendulum", agent="sac", expansion=expansion, horizon=horizon, budget="smoke")
+    tr, rs = warm(cfg)
+    ag = tr.agent
+    p = rs.agent.params
+    k_b, k_t = jax.random.split(jax.random.PRNGKey(0))
+    batch = rb.sample_windows(rs.replay, k_b, 8, ag.window)
+    if expansion != "retrace":
+        batch = jax.tree_util.tree_map(lambda x: x[:, 0], batch)
+
+    def tied(critic):  # the critic also appears inside the target
+        return ag._critic_loss(critic, p.replace(target_critic=critic), None, rs.norm, batch, k_t)[0]
+
+    y, _ = ag._critic_target(p.replace(target_critic=p.critic), None, rs.norm, batch, k_t)
+    first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if expansion == "retrace" else batch
+
+    def constant(critic):
+        q = ag.critic_net.apply(critic, rs.norm(first["obs"]), first["action"])
+        return 0.5 * jnp.mean((q - y[:, None]) ** 2)
+
+    g_tied, g_const = jax.grad(tied)(p.critic), jax.grad(constant)(p.critic)
+    leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: jnp.abs(a - b).max(), g_tied, g_const))
+    assert max(float(x) for x in leaves) < 1e-6
+    # ... and the target does depend on the target critic (so the test above can fail).
+    dy = jax.grad(lambda c: ag._critic_target(p.replace(target_critic=c), None, rs.norm, batch, k_t)[0].sum())(p.critic)
+    assert max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(dy)) > 0
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_ddpg_critic_expansion_target_by_hand(horizon):
+    """Deterministic policy and dynamics: the CE target is the discounted sum along the oracle
+    rollout of the target policy from the real next state, plus the target critic's bootstrap."""
+    env = LinearEnv(limit=float("inf"))  # no terminations
+    cfg = Config("inverted_pendulum", agent="ddpg", expansion="critic", horizon=horizon, budget="smoke")
+    tr, rs = warm(cfg, env)
+    ag, p, norm = tr.agent, rs.agent.params, rs.norm
+    batch = batch_of(tr, rs, jax.random.PRNGKey(1))
+    y, _ = ag._critic_target(p, None, norm, batch, jax.random.PRNGKey(2))
+
+    mu = lambda s: jnp.tanh(ag.policy_net.apply(p.target_policy, norm(s)))  # noqa: E731
+    gamma = cfg.gamma
+    for i in range(batch["reward"].shape[0]):
+        s = batch["next_obs"][i]
+        total = float(batch["reward"][i])
+        for t in range(1, horizon + 1):
+            a = mu(s)
+            s, r = env.sim_step(s, a)
+            total += gamma**t * float(r)
+        q = ag.critic_net.apply(p.target_critic, norm(s), mu(s)).min()
+        total += gamma ** (horizon + 1) * float(q)
+        assert float(y[i]) == pytest.approx(total, rel=1e-4, abs=1e-4)
+
+
+@pytest.mark.parametrize("agent", ["sac", "ddpg"])
+def test_actor_expansion_gradient_matches_finite_differences(agent):
+    """The AE gradient back-propagates through the model: compare with central differences (x64)."""
+    with jax.enable_x64(True):
+        env = LinearEnv(limit=float("inf"))
+        cfg = Config("inverted_pendulum", agent=agent, expansion="actor", horizon=3, budget="smoke")
+        tr, rs = warm(cfg, env)
+        ag = tr.agent
+        to64 = lambda t: jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x, t)  # noqa: E731
+        p = to64(rs.agent.params)
+        norm = to64(rs.norm)
+        batch = to64(batch_of(tr, rs, jax.random.PRNGKey(5), 4))
+        key = jax.random.PRNGKey(7)
+        loss = lambda pp: ag._actor_loss(pp, p, None, norm, batch, key)  # noqa: E731
+        g = jax.grad(loss)(p.policy)
+        direction = jax.tree_util.tree_map(lambda x: jax.random.normal(jax.random.PRNGKey(x.size), x.shape, x.dtype), p.policy)
+        analytic = sum(float((a * d).sum()) for a, d in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(direction)))
+        eps = 1e-6
+        plus = jax.tree_util.tree_map(lambda x, d: x + eps * d, p.policy, direction)
+        minus = jax.tree_util.tree_map(lambda x, d: x - eps * d, p.policy, direction)
+        numeric = (float(loss(plus)) - float(loss(minus))) / (2 * eps)
+        assert analytic == pytest.approx(numeric, rel=1e-5, abs=1e-8)
+        # The expanded objective differs from the H = 0 one (the model is really used).
+        plain = Config("inverted_pendulum", agent=agent, budget="smoke")
+        tr0 = Train(plain, env=env)
+        assert abs(float(loss(p.policy)) - float(tr0.agent._actor_loss(p.policy, p, None, norm, batch, key))) > 1e-6
+
+
+class PoisonedAgent:
+    """Wraps an agent: from step ``at`` on, seed 0's critic loss is NaN (an injected divergence)."""
+
+    def __init__(self, inner, at):
+        self.inner, self.at = inner, at
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def update(self, state, norm, replay, key, step):
+        new, metrics = self.inner.update(state, norm, replay, key, step)
+        poison = (jax.lax.axis_index(SEED_AXIS) == 0) & (step >= self.at)
+        metrics["critic_loss"] = jnp.where(poison, jnp.nan, metrics["critic_loss"])
+        return new, metrics
+
+
+def test_divergence_terminates_only_that_seed():
+    cfg = Config("inverted_pendulum", agent="sac", budget="smoke", num_evals=4, total_steps=32 + 64)
+    tr = Train(cfg, env=LinearEnv())
+    at = 48
+    tr.agent = PoisonedAgent(tr.agent, at)
+    res = tr.run(progress=False)
+    fate = {s.seed: s for s in res.seeds}
+    assert fate[0].status == "diverged" and fate[0].reason == "non-finite loss" and fate[0].terminated_at == at
+    assert fate[1].status == "ok"
+    m = res.metrics
+    assert m[m.seed == 0].step.max() <= at < m[m.seed == 1].step.max()
+    assert len(m[m.seed == 1]) == cfg.num_evals
+    assert np.isfinite(m[m.seed == 1].critic_loss).all()

@@ -1,0 +1,169 @@
+"""Named grids: what each figure runs at each budget, overrides, and what a budget drops."""
+
+import pytest
+
+from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config
+from dimreturn.grids import GRIDS, Grid, get_grid
+
+
+def keys(configs):
+    return {c.key for c in configs}
+
+
+# Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0).
+EXPECTED = {
+    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): 2 * (1 + 5 * 3),
+    ("sac_main", "smoke"): 1 * (1 + 5 * 2),
+    ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 32, ("ddpg_main", "smoke"): 11,
+    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 2 * (1 + 2 * 3),
+    ("dqn_main", "smoke"): 2 * (1 + 2 * 2),
+    ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 2 * (1 + 4 * 3),
+    ("sac_particles", "smoke"): 1 + 4 * 2,
+    ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 3),
+    ("discount", "smoke"): 2 * (1 + 2 * 1),
+    ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 2, ("target_analysis", "smoke"): 1,
+    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 2 * 32, ("gradients", "smoke"): 2 * 11,
+}
+
+
+def test_every_grid_is_listed_with_counts():
+    assert {name for name, _ in EXPECTED} == set(GRIDS)
+
+
+@pytest.mark.parametrize("name,budget", sorted(EXPECTED))
+def test_grid_expansion_counts(name, budget):
+    configs = GRIDS[name].configs(budget)
+    assert len(configs) == EXPECTED[name, budget]
+    assert len(keys(configs)) == len(configs)  # no run twice
+    assert all(c.budget == budget for c in configs)
+
+
+def test_horizon_zero_is_one_shared_baseline_per_env():
+    configs = GRIDS["sac_main"].configs("paper")
+    baselines = [c for c in configs if c.horizon == 0]
+    assert sorted(c.env for c in baselines) == sorted(CONTINUOUS_ENVS)
+    assert all(c.expansion == "none" and c.model is None and c.method == "sac" for c in baselines)
+    # Baselines come first within each env, so the normaliser of the aggregate is run first.
+    first_per_env = {}
+    for c in configs:
+        first_per_env.setdefault(c.env, c)
+    assert all(c.horizon == 0 for c in first_per_env.values())
+
+
+def test_sac_main_methods_and_horizons():
+    configs = GRIDS["sac_main"].configs("paper")
+    methods = {c.method for c in configs}
+    assert methods == {"sac", "sac-ce-oracle", "sac-ce-ensemble", "sac-ae-oracle", "sac-ae-ensemble", "sac-retrace"}
+    assert {c.horizon for c in configs} == {0, 1, 3, 5, 10, 20, 30}
+    assert all(c.particles == 1 for c in configs)
+
+
+def test_dqn_main_is_minatar_with_ce_oracle_and_retrace():
+    configs = GRIDS["dqn_main"].configs("paper")
+    assert {c.env for c in configs} == set(DISCRETE_ENVS)
+    assert {c.method for c in configs} == {"dqn", "dqn-ce-oracle", "dqn-retrace"}
+    assert {c.horizon for c in configs} == {0, 1, 3, 5, 10}
+
+
+def test_particles_per_method():
+    for c in GRIDS["sac_particles"].configs("paper"):
+        expected = {"critic": 30, "actor": 10, "none": 1}[c.expansion]
+        assert c.particles == expected, c.method
+
+
+def test_discount_grid_gammas_and_shared_points():
+    configs = GRIDS["discount"].configs("paper")
+    assert {c.gamma for c in configs} == {0.9, 0.95, 0.99}
+    assert {c.env for c in configs} == {"inverted_pendulum"}
+    # gamma 0.95 is InvertedPendulum's preset: those runs are sac_main's runs, stored once.
+    at_preset = keys(c for c in configs if c.gamma == 0.95)
+    sac = keys(GRIDS["sac_main"].configs("paper", envs=["inverted_pendulum"], methods=["ce-oracle", "retrace"]))
+    assert at_preset == sac
+
+
+def test_shared_grids_reuse_records():
+    sac, ddpg = keys(GRIDS["sac_main"].configs("paper")), keys(GRIDS["ddpg_main"].configs("paper"))
+    assert keys(GRIDS["gradients"].configs("paper")) == sac | ddpg
+    targets = GRIDS["target_analysis"].configs("paper")
+    assert keys(targets) <= sac and all(c.method == "sac" and c.horizon == 0 for c in targets)
+
+
+@pytest.mark.parametrize("name", sorted(GRIDS))
+def test_smaller_budgets_are_subsets_of_the_paper_grid(name):
+    grid = GRIDS[name]
+    strip = lambda cs: {(c.env, c.agent, c.method, c.horizon, c.particles, c.gamma) for c in cs}  # noqa: E731
+    paper = strip(grid.configs("paper"))
+    assert strip(grid.configs("quick")) <= paper
+    assert strip(grid.configs("smoke")) <= paper
+
+
+def test_smoke_keeps_every_method_code_path():
+    for name in ("sac_main", "ddpg_main", "dqn_main", "sac_particles"):
+        grid = GRIDS[name]
+        assert {c.method for c in grid.configs("smoke")} == {c.method for c in grid.configs("paper")}, name
+
+
+def test_quick_keeps_the_small_envs():
+    assert {c.env for c in GRIDS["sac_main"].configs("quick")} == {"inverted_pendulum", "cartpole_swingup"}
+    assert 1 <= len({c.env for c in GRIDS["dqn_main"].configs("quick")}) <= 2
+
+
+def test_dropped_says_what_a_budget_leaves_out():
+    grid = GRIDS["sac_main"]
+    assert grid.dropped("paper") == []
+    quick = "\n".join(grid.dropped("quick"))
+    for word in ("hopper", "walker2d", "halfcheetah", "horizons 10, 20, 30", "5 seeds", "the paper has 9",
+                 "cartpole_swingup runs 50,000 steps"):
+        assert word in quick
+    assert "inverted_pendulum, cartpole_swingup, hopper" in quick  # the full axis, for the reader
+    assert "envs" not in "\n".join(grid.dropped("quick", envs=list(CONTINUOUS_ENVS)))
+    assert any("seeds" in line for line in grid.dropped("paper", seeds=3))
+
+
+def test_overrides_replace_the_budget_choice():
+    grid = GRIDS["sac_main"]
+    configs = grid.configs("quick", envs=["hopper"], horizons=[0, 30], methods=["retrace"], seeds=2)
+    assert [(c.env, c.method, c.horizon, c.seeds) for c in configs] == [
+        ("hopper", "sac", 0, 2), ("hopper", "sac-retrace", 30, 2)]
+    assert grid.configs("paper", envs="hopper") == grid.configs("paper", envs=["hopper"])
+    # The grid's order whatever the override's order, and no duplicates.
+    assert [c.horizon for c in grid.configs("smoke", horizons=[3, 0, 3], methods=["retrace"])] == [0, 3]
+
+
+@pytest.mark.parametrize("overrides,field,allowed", [
+    (dict(envs=["hoper"]), "envs", "inverted_pendulum, cartpole_swingup, hopper, walker2d, halfcheetah"),
+    (dict(envs=["breakout"]), "envs", "inverted_pendulum"),
+    (dict(horizons=[2]), "horizons", "0, 1, 3, 5, 10, 20, 30"),
+    (dict(horizons=["3"]), "horizons", "0, 1, 3"),
+    (dict(horizons=[]), "horizons", "0, 1, 3"),
+    (dict(methods=["mve"]), "methods", "ce-oracle, ce-ensemble, retrace, ae-oracle, ae-ensemble"),
+    (dict(seeds=0), "seeds", "an integer >= 1"),
+    (dict(seeds=2.5), "seeds", "an integer >= 1"),
+    (dict(gammas=[0.5]), "gammas", "preset"),
+])
+def test_bad_overrides_name_grid_field_and_allowed_values(overrides, field, allowed):
+    with pytest.raises(ValueError) as error:
+        GRIDS["sac_main"].configs("quick", **overrides)
+    message = str(error.value)
+    assert "grid 'sac_main'" in message and field in message and allowed in message
+
+
+def test_bad_budget_and_unknown_grid():
+    with pytest.raises(ValueError, match="grid 'dqn_main': budget = 'huge'.*smoke, quick, paper"):
+        GRIDS["dqn_main"].configs("huge")
+    with pytest.raises(ValueError, match="unknown grid 'sac'.*sac_main"):
+        get_grid("sac")
+    assert get_grid(GRIDS["discount"]) is GRIDS["discount"]
+
+
+def test_discount_override_of_gammas():
+    configs = GRIDS["discount"].configs("smoke", gammas=[0.95])
+    assert {c.gamma for c in configs} == {0.95}
+    assert len(configs) == 1 + 2 * 1
+
+
+def test_a_custom_grid_resolves_like_the_named_ones():
+    grid = Grid("mine", "none", ("sac",), ("inverted_pendulum",), ("ce-oracle",), (0, 5), particles={"ce-oracle": 4})
+    resolved = grid.resolve("smoke")
+    assert [(c.horizon, c.particles) for c in resolved.configs] == [(0, 1), (5, 4)]
+    assert resolved.configs[1] == Config("inverted_pendulum", expansion="critic", horizon=5, particles=4, budget="smoke")

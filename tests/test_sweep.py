@@ -1,0 +1,370 @@
+"""Sweeps: skipping what is stored, failure isolation, resume after SIGKILL, the executors, the CLI.
+
+The run function is :class:`sweep_fakes.FakeRun`, which leaves a marker file per run start and
+end, so each test counts how often every config really ran.
+"""
+
+import argparse
+import functools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from dimreturn import sweep as sweep_module
+from dimreturn.grids import GRIDS
+from dimreturn.store import CorruptRecordWarning, Store
+from dimreturn.sweep import ClusterOptions, add_sweep_parser, describe, sweep, sweep_main
+
+from sweep_fakes import FakeRun, markers
+
+TESTS = Path(__file__).parent
+SMOKE = GRIDS["sac_main"].configs("smoke")  # 11 runs on inverted_pendulum
+TWO_METHODS = ["ce-oracle", "retrace"]
+SMOKE_TWO = GRIDS["sac_main"].configs("smoke", methods=TWO_METHODS)  # 5 runs
+
+
+def counts(folder, phase):
+    return Counter(p.name.split(".")[0] for p in Path(folder).glob(f"*.{phase}"))
+
+
+def run(tmp_path, **kw):
+    kw.setdefault("run_fn", FakeRun(str(tmp_path / "markers")))
+    return sweep("sac_main", "smoke", results=tmp_path / "results", compilation_cache=False, progress=False, **kw)
+
+
+def test_sweep_runs_everything_once_then_skips_it(tmp_path, capsys):
+    summary = run(tmp_path)
+    assert summary.ok and len(summary.done) == len(SMOKE) and summary.skipped == []
+    store = Store(tmp_path / "results")
+    assert all(store.has(c) for c in SMOKE) and len(store.keys()) == len(SMOKE)
+    assert counts(tmp_path / "markers", "end") == {c.key: 1 for c in SMOKE}
+    assert f"{len(SMOKE)} done, 0 already stored, 0 failed" in capsys.readouterr().out
+
+    again = run(tmp_path)
+    assert again.ok and again.done == [] and len(again.skipped) == len(SMOKE)
+    assert counts(tmp_path / "markers", "start") == {c.key: 1 for c in SMOKE}  # nothing rerun
+    assert f"0 done, {len(SMOKE)} already stored" in capsys.readouterr().out
+
+
+def test_sweep_summary_reports_dropped_and_diverged(tmp_path):
+    summary = run(tmp_path, run_fn=FakeRun(str(tmp_path / "m"), diverge_horizon=3))
+    text = str(summary)
+    assert "dropped at this budget: sac_main at smoke: horizons 5, 10, 20, 30 left out" in text
+    diverged = [line for line in text.splitlines() if "diverged:" in line]
+    assert len(diverged) == 5  # seed 0 of each method at H = 3
+    assert "H=3" in diverged[0] and "seed 0 at step 96 (non-finite loss)" in diverged[0]
+    # Stored records' diverged seeds are reported by a later sweep too.
+    assert len(run(tmp_path).diverged) == 5
+
+
+def test_one_failing_config_does_not_stop_the_others(tmp_path):
+    summary = run(tmp_path, run_fn=FakeRun(str(tmp_path / "m"), fail_horizons=(1,)))
+    assert not summary.ok
+    failed = {o.key for o in summary.failed}
+    assert failed == {c.key for c in SMOKE if c.horizon == 1} and len(failed) == 5
+    assert len(summary.done) == len(SMOKE) - 5
+    text = str(summary)
+    assert text.count("FAILED:") == 5 and "RuntimeError: fake failure of sac-ce-oracle on inverted_pendulum at H=1" in text
+    for outcome in summary.failed:  # the whole traceback is kept
+        log = Path(outcome.log).read_text()
+        assert "Traceback (most recent call last)" in log and "sweep_fakes.py" in log and outcome.key in log
+        assert Path(outcome.log).parent == tmp_path / "results" / "failures"
+    # A second sweep retries only what failed.
+    retry = run(tmp_path, run_fn=FakeRun(str(tmp_path / "m")))
+    assert retry.ok and {o.key for o in retry.done} == failed
+
+
+def test_bad_overrides_raise_before_anything_runs(tmp_path):
+    for bad in (dict(envs=["hopperr"]), dict(horizons=[7]), dict(methods=["mbpo"]), dict(seeds=-1),
+                dict(executor="ray"), dict(jobs=0)):
+        with pytest.raises(ValueError) as error:
+            run(tmp_path, **bad)
+        assert ("grid 'sac_main'" in str(error.value)) or ("allowed" in str(error.value))
+    assert not (tmp_path / "results").exists() and not (tmp_path / "markers").exists()
+
+
+@pytest.mark.parametrize("corruption", ["truncated parquet", "edited config", "wrong schema"])
+def test_a_corrupted_record_is_detected_reported_and_rerun(tmp_path, corruption):
+    run(tmp_path)
+    victim = SMOKE[2]
+    where = tmp_path / "results" / victim.key
+    if corruption == "truncated parquet":
+        data = (where / "metrics.parquet").read_bytes()
+        (where / "metrics.parquet").write_bytes(data[:100])
+    else:
+        name, field, value = (("config.json", "horizon", 30) if corruption == "edited config"
+                              else ("provenance.json", "schema_version", 0))
+        d = json.loads((where / name).read_text())
+        d[field] = value
+        (where / name).write_text(json.dumps(d))
+    with pytest.warns(CorruptRecordWarning):
+        summary = run(tmp_path)
+    assert [o.key for o in summary.done] == [victim.key] and len(summary.skipped) == len(SMOKE) - 1
+    assert [q.key for q in summary.quarantined] == [victim.key]
+    assert f"invalid record {victim.key} moved to" in str(summary)
+    assert counts(tmp_path / "markers", "end")[victim.key] == 2
+    assert Store(tmp_path / "results").has(victim)
+    assert len(list((tmp_path / "results" / ".corrupt").iterdir())) == 1
+
+
+SWEEP_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+from sweep_fakes import FakeRun
+from dimreturn.sweep import sweep
+summary = sweep("sac_main", "smoke", results={results!r}, jobs={jobs}, compilation_cache=False, progress=False,
+                methods={methods!r}, run_fn=FakeRun({markers!r}, seconds={seconds}, block_at={block_at}))
+sys.exit(0 if summary.ok else 1)
+"""
+
+
+def start_sweep(tmp_path, jobs=1, seconds=0.0, block_at=None, methods=None):
+    script = SWEEP_SCRIPT.format(tests=str(TESTS), results=str(tmp_path / "results"), methods=methods,
+                                 markers=str(tmp_path / "markers"), jobs=jobs, seconds=seconds, block_at=block_at)
+    return subprocess.Popen([sys.executable, "-c", script], start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_for(condition, process, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert process.poll() is None, f"sweep exited early:\n{process.stdout.read()}"
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def record_files(results):
+    """(key -> inode and bytes of provenance.json): a rewritten record would change both."""
+    store = Store(results)
+    return {k: ((results / k / "provenance.json").stat().st_ino, (results / k / "provenance.json").read_bytes())
+            for k in store.keys()}
+
+
+def test_resume_after_sigkill_runs_every_config_exactly_once(tmp_path):
+    sweeper = start_sweep(tmp_path, block_at=5)
+    wait_for(lambda: (tmp_path / "markers" / "blocked").exists(), sweeper)
+    os.killpg(sweeper.pid, signal.SIGKILL)
+    sweeper.wait()
+    results = tmp_path / "results"
+    before = record_files(results)
+    assert set(before) == {c.key for c in SMOKE[:4]}  # the four finished runs, complete
+    killed = SMOKE[4].key
+    assert counts(tmp_path / "markers", "start")[killed] == 1 and not (results / killed).exists()
+
+    (tmp_path / "markers" / "blocked").unlink()
+    resumed = start_sweep(tmp_path)
+    output, _ = resumed.communicate(timeout=120)
+    assert resumed.returncode == 0, output
+    assert f"{len(SMOKE) - 4} done, 4 already stored, 0 failed" in output
+    assert counts(tmp_path / "markers", "end") == {c.key: 1 for c in SMOKE}
+    starts = counts(tmp_path / "markers", "start")
+    assert starts[killed] == 2 and all(starts[c.key] == 1 for c in SMOKE if c.key != killed)
+    after = record_files(results)
+    assert set(after) == {c.key for c in SMOKE}
+    assert all(after[k] == before[k] for k in before)  # no completed record lost or rewritten
+
+
+def test_resume_after_sigkill_with_two_worker_processes(tmp_path):
+    sweeper = start_sweep(tmp_path, jobs=2, seconds=0.2, methods=TWO_METHODS)
+    results = tmp_path / "results"
+    wait_for(lambda: results.exists() and len(Store(results).keys()) >= 2, sweeper)
+    os.killpg(sweeper.pid, signal.SIGKILL)  # the sweep and both workers, mid-run
+    sweeper.wait()
+    before = record_files(results)
+    started_before = counts(tmp_path / "markers", "start")
+
+    resumed = start_sweep(tmp_path, jobs=2, methods=TWO_METHODS)
+    output, _ = resumed.communicate(timeout=120)
+    assert resumed.returncode == 0, output
+    after = record_files(results)
+    assert set(after) == {c.key for c in SMOKE_TWO} and len(before) < len(after)
+    assert all(after[k] == before[k] for k in before)
+    starts = counts(tmp_path / "markers", "start")
+    assert all(starts[k] == started_before[k] for k in before)  # stored runs were not rerun
+    assert all(starts[c.key] >= 1 for c in SMOKE_TWO)
+
+
+def test_two_local_worker_processes(tmp_path):
+    summary = run(tmp_path, jobs=2, run_fn=FakeRun(str(tmp_path / "m"), die_horizons=(3,)), methods=TWO_METHODS)
+    # A worker killed by a signal fails only its own run.
+    dead = {c.key for c in SMOKE_TWO if c.horizon == 3}
+    assert {o.key for o in summary.failed} == dead and len(dead) == 2
+    assert all("worker process died with exit code -9" in o.error for o in summary.failed)
+    assert {o.key for o in summary.done} == {c.key for c in SMOKE_TWO} - dead
+    pids = {p.name.split(".")[1] for p in (tmp_path / "m").glob("*.end")}
+    assert len(pids) == len(summary.done) and str(os.getpid()) not in pids  # a fresh process per run
+
+
+def importable_fakes(monkeypatch):
+    """Let submitit's job processes unpickle FakeRun (sbatch exports this environment too)."""
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+
+
+def test_submitit_local_executor_runs_real_subprocesses(tmp_path, monkeypatch):
+    importable_fakes(monkeypatch)
+    summary = run(tmp_path, executor="submitit-local", jobs=2,
+                  run_fn=FakeRun(str(tmp_path / "m"), fail_horizons=(3,), die_horizons=(1,)),
+                  cluster=ClusterOptions(gpus_per_task=0, timeout_min=5), methods=TWO_METHODS)
+    configs = SMOKE_TWO
+    by_horizon = {h: {c.key for c in configs if c.horizon == h} for h in (0, 1, 3)}
+    assert {o.key for o in summary.done} == by_horizon[0]
+    assert {o.key for o in summary.failed} == by_horizon[1] | by_horizon[3]
+    died = [o for o in summary.failed if o.key in by_horizon[1]]
+    assert all("did not finish" in o.error for o in died)
+    raised = [o for o in summary.failed if o.key in by_horizon[3]]
+    assert all("RuntimeError: fake failure" in o.error for o in raised)
+    assert all(o.job_id for o in summary.outcomes)
+    store = Store(tmp_path / "results")
+    assert [c.key for c in configs if store.has(c)] == list(by_horizon[0])
+    assert not (counts(tmp_path / "m", "end").keys() & {str(os.getpid())})
+
+
+def slurm_up():
+    if shutil.which("sbatch") is None or shutil.which("scontrol") is None:
+        return False
+    ping = subprocess.run(["scontrol", "ping"], capture_output=True, text=True)
+    idle = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True)
+    return "UP" in ping.stdout and any(s in idle.stdout for s in ("idle", "mixed", "allocated"))
+
+
+@pytest.mark.skipif(not slurm_up(), reason="no SLURM cluster answers here (bring one up with .ci/slurm/up.sh)")
+def test_slurm_executor_runs_a_job_array_into_the_store(tmp_path, monkeypatch):
+    importable_fakes(monkeypatch)
+    options = ClusterOptions(gpus_per_task=0, cpus_per_task=1, mem_gb=0.5, timeout_min=10, poll_s=0.5)
+    configs = GRIDS["dqn_main"].configs("smoke", envs=["breakout"])
+    summary = sweep("dqn_main", "smoke", envs=["breakout"], executor="slurm", results=tmp_path / "results",
+                    run_fn=FakeRun(str(tmp_path / "m"), fail_horizons=(3,), die_horizons=(1,)), cluster=options,
+                    compilation_cache=False, progress=False)
+    assert {o.key for o in summary.done} == {c.key for c in configs if c.horizon == 0}
+    raised = {o.key: o.error for o in summary.failed if "RuntimeError: fake failure" in o.error}
+    killed = {o.key: o.error for o in summary.failed if "did not finish" in o.error}  # found through squeue
+    assert set(raised) == {c.key for c in configs if c.horizon == 3}
+    assert set(killed) == {c.key for c in configs if c.horizon == 1}
+    array_ids = {o.job_id.split("_")[0] for o in summary.outcomes}
+    assert len(array_ids) == 1 and all("_" in o.job_id for o in summary.outcomes)  # one job array
+    store = Store(tmp_path / "results")
+    for outcome in summary.done:
+        prov = json.loads((store.root / outcome.key / "provenance.json").read_text())
+        assert prov["slurm_job"] is not None and prov["key"] == outcome.key
+    again = sweep("dqn_main", "smoke", envs=["breakout"], executor="slurm", results=tmp_path / "results",
+                  run_fn=FakeRun(str(tmp_path / "m")), cluster=options, compilation_cache=False, progress=False)
+    assert again.ok and {o.key for o in again.done} == {c.key for c in configs if c.horizon > 0}
+    assert counts(tmp_path / "m", "end") == {c.key: 1 for c in configs}
+
+
+def test_slurm_parameters_ask_for_a_gpu_per_task_by_default():
+    params = ClusterOptions(partition="gpu", additional={"account": "rl"}).parameters("slurm", "x")
+    assert params["gpus_per_node"] == 1 and params["tasks_per_node"] == 1 and params["nodes"] == 1
+    assert params["slurm_partition"] == "gpu" and params["slurm_additional_parameters"] == {"account": "rl"}
+    assert "slurm_partition" not in ClusterOptions().parameters("local", "x")
+
+
+def test_a_preempted_task_is_requeued_and_completes(tmp_path, monkeypatch):
+    # What SLURM does on preemption (signal, requeue), through submitit's local executor.
+    import submitit
+
+    importable_fakes(monkeypatch)
+    config = SMOKE[0]
+    executor = submitit.AutoExecutor(folder=tmp_path / "jobs" / "%j", cluster="local")
+    executor.update_parameters(**ClusterOptions(gpus_per_task=0, timeout_min=5).parameters("local", "preempted"))
+    task = functools.partial(sweep_module.run_and_store, results=str(tmp_path / "results"),
+                             run_fn=FakeRun(str(tmp_path / "m"), block_at=1), compilation_cache=False)
+    job = executor.submit(sweep_module.ClusterTask(task), config)
+    deadline = time.monotonic() + 60
+    while not (tmp_path / "m" / "blocked").exists():
+        assert time.monotonic() < deadline and not job.done(), job.stderr()
+        time.sleep(0.05)
+    job._interrupt()  # the preemption signal submitit's job handler turns into a requeue
+    outcome = job.result()
+    assert outcome.status == "done" and outcome.key == config.key
+    assert counts(tmp_path / "m", "start")[config.key] == 2 and counts(tmp_path / "m", "end")[config.key] == 1
+    assert Store(tmp_path / "results").has(config)
+
+
+def test_compilation_cache_is_on_by_default(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(sweep_module, "enable_compilation_cache", calls.append)
+    sweep("target_analysis", "smoke", results=tmp_path / "r", run_fn=FakeRun(str(tmp_path / "m")), progress=False)
+    sweep("target_analysis", "smoke", results=tmp_path / "r2", run_fn=FakeRun(str(tmp_path / "m")),
+          compilation_cache=tmp_path / "cache", progress=False)
+    sweep("target_analysis", "smoke", results=tmp_path / "r3", run_fn=FakeRun(str(tmp_path / "m")),
+          compilation_cache=False, progress=False)
+    assert calls == [None, tmp_path / "cache"]
+
+
+def test_enable_compilation_cache_writes_small_programs(tmp_path):
+    code = textwrap.dedent(f"""
+        import jax, jax.numpy as jnp
+        jax.jit(lambda x: x * 2)(jnp.ones(3))  # compiled before the cache is on
+        from dimreturn.compile_cache import enable_compilation_cache
+        print(enable_compilation_cache({str(tmp_path / 'cache')!r}))
+        jax.jit(lambda x: jnp.sin(x) + 1)(jnp.ones(3)).block_until_ready()
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert out.stdout.strip().endswith(str(tmp_path / "cache"))
+    assert any(p.is_file() for p in (tmp_path / "cache").rglob("*"))
+
+
+def test_cache_directory_from_the_environment(tmp_path, monkeypatch):
+    from dimreturn.compile_cache import default_cache_dir, enable_compilation_cache
+
+    monkeypatch.setenv("DIMRETURN_JAX_CACHE", str(tmp_path / "c"))
+    assert default_cache_dir() == tmp_path / "c"
+    monkeypatch.setenv("DIMRETURN_JAX_CACHE", "off")
+    assert default_cache_dir() is None and enable_compilation_cache() is None
+    monkeypatch.delenv("DIMRETURN_JAX_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert default_cache_dir() == tmp_path / "x" / "dimreturn" / "jax"
+
+
+# ----- command line ----------------------------------------------------------------------------
+def cli(*argv):
+    parser = argparse.ArgumentParser(prog="dimreturn")
+    add_sweep_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["sweep", *argv])
+    return args.func(args)
+
+
+def test_cli_sweeps_resumes_and_lists(tmp_path, capsys):
+    results = str(tmp_path / "r")
+    common = ["--budget", "smoke", "--results", results, "--run-fn", "sweep_fakes:quick_run", "--no-jax-cache"]
+    assert cli("dqn_main", *common, "--envs", "breakout", "--horizons", "0", "3", "--seeds", "3") == 0
+    out = capsys.readouterr().out
+    assert "sweep dqn_main at budget smoke (local): 3 runs; 3 done" in out
+    configs = GRIDS["dqn_main"].configs("smoke", envs=["breakout"], horizons=[0, 3], seeds=3)
+    assert all(Store(results).has(c) and c.seeds == 3 for c in configs)
+    assert cli("dqn_main", "--dry-run", "--budget", "smoke", "--results", results, "--seeds", "3") == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert sum(line.startswith("stored ") for line in listed) == 3
+    assert sum(line.startswith("missing") for line in listed) == 7
+    assert f"stored   {describe(configs[0])}" in listed
+
+
+def test_cli_rejects_bad_values_with_exit_code_2(tmp_path, capsys):
+    assert cli("sac_main", "--budget", "smoke", "--results", str(tmp_path), "--horizons", "2") == 2
+    err = capsys.readouterr().err
+    assert "grid 'sac_main': horizons = 2 is not allowed; allowed: 0, 1, 3, 5, 10, 20, 30" in err
+    with pytest.raises(SystemExit):
+        cli("sac_mian", "--budget", "smoke")
+
+
+def test_cli_exit_code_1_when_a_run_failed(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep_module, "train_run", FakeRun(str(tmp_path / "m"), fail_horizons=(0,)))
+    assert cli("target_analysis", "--budget", "smoke", "--results", str(tmp_path / "r"), "--no-jax-cache") == 1
+
+
+def test_python_dash_m_entry_point(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "dimreturn.sweep", "discount", "--budget", "smoke", "--dry-run",
+                          "--results", str(tmp_path)], capture_output=True, text=True, check=True)
+    assert out.stdout.count("missing") == len(GRIDS["discount"].configs("smoke"))
+    assert "gamma=0.9" in out.stdout and "gammas 0.95 left out" in out.stdout
