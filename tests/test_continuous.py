@@ -90,7 +90,7 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
         norm = to64(rs.norm)
         batch = to64(batch_of(tr, rs, jax.random.PRNGKey(5), 4))
         key = jax.random.PRNGKey(7)
-        loss = lambda pp: ag._actor_loss(pp, p, None, norm, batch, key)  # noqa: E731
+        loss = lambda pp: ag._actor_loss(pp, p, None, norm, batch, key)[0]  # noqa: E731
         g = jax.grad(loss)(p.policy)
         direction = jax.tree_util.tree_map(lambda x: jax.random.normal(jax.random.PRNGKey(x.size), x.shape, x.dtype), p.policy)
         analytic = sum(float((a * d).sum()) for a, d in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(direction)))
@@ -102,7 +102,7 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
         # The expanded objective differs from the H = 0 one (the model is really used).
         plain = Config("inverted_pendulum", agent=agent, budget="smoke")
         tr0 = Train(plain, env=env)
-        assert abs(float(loss(p.policy)) - float(tr0.agent._actor_loss(p.policy, p, None, norm, batch, key))) > 1e-6
+        assert abs(float(loss(p.policy)) - float(tr0.agent._actor_loss(p.policy, p, None, norm, batch, key)[0])) > 1e-6
 
 
 class PoisonedAgent:

@@ -121,6 +121,31 @@ class EnsembleHyper:
 
 
 @dataclass(frozen=True)
+class TargetAnalysis:
+    """The Q3 analysis of ``fig:sac_h_target_wasserstein``, measured at every log interval.
+
+    For ``samples`` replayed ``(s, a)``, ``particles`` H-step targets ``Q^H(s, a)``
+    (``eq:n_step_q``, oracle rollouts) per horizon, compared with ``particles`` Monte Carlo
+    returns of ``mc_horizon`` steps (the paper: P = 100, horizon 300, 10^4 samples, 25
+    checkpoints = ``num_evals``).
+    """
+
+    samples: int = 10_000
+    particles: int = 100
+    mc_horizon: int = 300
+    horizons: tuple[int, ...] = PAPER_HORIZONS
+    chunk: int = 1_000  # samples rolled out at once (memory bound)
+
+    @classmethod
+    def for_budget(cls, budget: str) -> "TargetAnalysis":
+        if budget == "smoke":
+            return cls(samples=8, particles=4, mc_horizon=8, horizons=(0, 1, 3), chunk=8)
+        if budget == "quick":
+            return cls(samples=128, particles=32, mc_horizon=100, horizons=PAPER_HORIZONS, chunk=64)
+        return cls()
+
+
+@dataclass(frozen=True)
 class BudgetSpec:
     """What a budget changes. ``None`` keeps the paper's value."""
 
@@ -197,6 +222,7 @@ class Config:
     continuous: ContinuousHyper | None = None
     dqn: DQNHyper | None = None
     ensemble: EnsembleHyper | None = None
+    target_analysis: TargetAnalysis | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
@@ -236,6 +262,15 @@ class Config:
             _fail("gamma", self.gamma, "a number in [0, 1)")
         if self.seeds is not None and (not isinstance(self.seeds, int) or self.seeds < 1):
             _fail("seeds", self.seeds, "an integer >= 1")
+        if self.target_analysis is not None:
+            if discrete:
+                _fail("target_analysis", self.target_analysis, "None for discrete envs (the analysis is SAC/DDPG's)")
+            ta = self.target_analysis
+            for name in ("samples", "particles", "mc_horizon", "chunk"):
+                if getattr(ta, name) < 1:
+                    _fail(f"target_analysis.{name}", getattr(ta, name), "an integer >= 1")
+            if any(h < 0 or h > ta.mc_horizon for h in ta.horizons):
+                _fail("target_analysis.horizons", ta.horizons, f"integers in [0, mc_horizon = {ta.mc_horizon}]")
 
         # Canonical form: H = 0 is the plain agent; the model matters only for CE and AE.
         if self.horizon == 0:
@@ -342,7 +377,8 @@ class Config:
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ValueError(f"config has unknown fields {sorted(unknown)}")
-        for name, typ in (("continuous", ContinuousHyper), ("dqn", DQNHyper), ("ensemble", EnsembleHyper)):
+        for name, typ in (("continuous", ContinuousHyper), ("dqn", DQNHyper), ("ensemble", EnsembleHyper),
+                          ("target_analysis", TargetAnalysis)):
             if isinstance(d.get(name), Mapping):
                 sub = dict(d[name])
                 for k, v in sub.items():
@@ -354,7 +390,7 @@ class Config:
     def replace(self, **changes: Any) -> "Config":
         """A new validated config; derived fields are recomputed unless given."""
         base = {k: getattr(self, k) for k in ("env", "agent", "expansion", "model", "horizon",
-                                              "particles", "gamma", "seeds", "budget")}
+                                              "particles", "gamma", "seeds", "budget", "target_analysis")}
         if "env" in changes or "budget" in changes:
             base["gamma"] = None
         base.update(changes)

@@ -71,6 +71,12 @@ class ContinuousAgent:
         # What the replay must keep for this expansion (snapshots are the costly part).
         self.replay_fields = {"snapshot": self.expansion == "actor" and self._model_needs_snapshots(),
                               "next_snapshot": self.expansion == "critic" and self._model_needs_snapshots()}
+        if config.target_analysis is not None:  # Q3 restarts the simulator from replayed s
+            self.replay_fields["snapshot"] = True
+        if model is not None and getattr(model, "replay_fields", None):
+            # e.g. the ensemble's held-out compounding error restarts the oracle from snapshots
+            self.replay_fields = {k: self.replay_fields.get(k, False) or v for k, v in
+                                  {**self.replay_fields, **model.replay_fields}.items()}
         self.window = self.horizon + 1 if self.expansion == "retrace" else 1
 
     def _model_needs_snapshots(self) -> bool:
@@ -78,15 +84,41 @@ class ContinuousAgent:
 
     # ----- initialisation -----------------------------------------------------------------
     def init(self, key: jax.Array, obs_shape: tuple[int, ...]) -> AgentState:
-        k_pi, k_q = jax.random.split(key)
+        k_pi, k_q, k_model = jax.random.split(key, 3)
         obs = jnp.zeros(obs_shape)
         act = jnp.zeros((self.action_size,))
         policy = self.policy_net.init(k_pi, obs)
         critic = self.critic_net.init(k_q, obs, act)
         log_alpha = jnp.log(jnp.asarray(self.hp.alpha_init if self.sac else 1.0, jnp.float32))
         params = Params(policy, critic, critic, None if self.sac else policy, log_alpha)
+        model_params, model_opt = (self.model.init(k_model, obs_shape, self.action_size)
+                                   if self.learned_model else (None, None))
         return AgentState(params, self.policy_tx.init(policy), self.critic_tx.init(critic),
-                          self.alpha_tx.init(log_alpha), None, None)
+                          self.alpha_tx.init(log_alpha), model_params, model_opt)
+
+    # ----- the learned model's training (hooks of the loop; no-ops for the oracle) ----------
+    @property
+    def learned_model(self) -> bool:
+        return self.model is not None and hasattr(self.model, "train_step")
+
+    def pretrain(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array) -> AgentState:
+        """Fit the learned model on the warm-up data before the agent starts learning."""
+        if not self.learned_model:
+            return state
+        params, opt = self.model.pretrain(state.model_params, state.model_opt, norm, replay, key)
+        return state.replace(model_params=params, model_opt=opt)
+
+    def model_step(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array,
+                   step: jax.Array) -> tuple[AgentState, dict]:
+        """The learned model's updates after each vectorised env step (its schedule is its own)."""
+        params, opt, metrics = self.model.train_step(state.model_params, state.model_opt, norm, replay, key, step)
+        return state.replace(model_params=params, model_opt=opt), metrics
+
+    def interval_metrics(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array) -> dict:
+        """Held-out model quality at the end of each log interval (learned model only)."""
+        if not self.learned_model:
+            return {}
+        return self.model.evaluate(state.model_params, norm, replay, key)
 
     def alpha(self, params: Params) -> jax.Array:
         return jnp.exp(params.log_alpha) if self.sac else jnp.zeros(())
@@ -211,16 +243,21 @@ class ContinuousAgent:
         for the oracle), with the online critic at ``s_H``; as in the authors' code the expanded
         objective is divided by ``H + 1``. DDPG: deterministic ``a = mu(s)``, no entropy.
         """
-        act = self._actor_policy(policy_params, self.alpha(params), norm)
+        alpha = self.alpha(params)
+        act = self._actor_policy(policy_params, alpha, norm)
 
-        def value(obs, k):  # Q(s, a) - alpha log pi(a|s), a ~ pi(s)
-            a, ent = act(obs, k)
-            return self.critic_net.apply(params.critic, norm(obs), a).min(-1) + ent
+        def value(obs, k):  # (Q(s, a) - alpha log pi(a|s), log pi(a|s)), a ~ pi(s)
+            if self.sac:
+                a, _, logp = self.sample(policy_params, norm(obs), k)
+            else:
+                a, logp = act(obs, k)[0], jnp.zeros(())
+            return self.critic_net.apply(params.critic, norm(obs), a).min(-1) - alpha * logp, logp
 
         B = batch["obs"].shape[0]
-        k_start, k_roll = jax.random.split(key)
+        k_start, k_roll, k_logp = jax.random.split(key, 3)
         if self.expansion != "actor":
-            return -jax.vmap(value)(batch["obs"], jax.random.split(k_roll, B)).mean()
+            objective, logp = jax.vmap(value)(batch["obs"], jax.random.split(k_roll, B))
+            return -objective.mean(), logp
 
         starts = jax.vmap(self.model.start)(batch.get("snapshot"), batch["obs"], jax.random.split(k_start, B))
 
@@ -229,36 +266,28 @@ class ContinuousAgent:
                 k_ro, k_v = jax.random.split(kp)
                 ro = rollout(self.model, model_params, start, obs0, act, self.horizon, k_ro)
                 return estimators.n_step_return(ro.rewards, ro.entropies, ro.terminated,
-                                                value(ro.obs[-1], k_v), self.gamma)
+                                                value(ro.obs[-1], k_v)[0], self.gamma)
             return jax.vmap(particle)(jax.random.split(k, self.particles)).mean()
 
         objective = jax.vmap(one)(starts, batch["obs"], jax.random.split(k_roll, B))
-        return -objective.mean() / (self.horizon + 1)
+        # log pi(a|s) at the replayed states, for the temperature update.
+        logp = jax.lax.stop_gradient(self.sample(policy_params, norm(batch["obs"]), k_logp)[2])
+        return -objective.mean() / (self.horizon + 1), logp
 
     # ----- one gradient update ------------------------------------------------------------
     def update(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array, step: jax.Array):
-        """Temperature, critic, actor and target updates on one minibatch (one per transition)."""
+        """Critic, actor, temperature and target updates on one minibatch (one per transition).
+
+        All three losses see the parameters from before this update, except that the actor
+        sees the freshly updated critic (as in brax's SAC).
+        """
         del step
-        k_batch, k_alpha, k_target, k_actor = jax.random.split(key, 4)
+        k_batch, k_target, k_actor = jax.random.split(key, 3)
         B = self.config.batch_size
         windows = rb.sample_windows(replay, k_batch, B, self.window)
         batch = jax.tree_util.tree_map(lambda x: x[:, 0], windows)
         p = state.params
         metrics = {}
-
-        # Temperature (SAC), brax form: alpha * (-log pi - target entropy), log pi stopped.
-        if self.sac:
-            _, _, logp = self.sample(p.policy, norm(batch["obs"]), k_alpha)
-
-            def alpha_loss_fn(log_alpha):
-                return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-logp - self.target_entropy))
-
-            alpha_loss, g = jax.value_and_grad(alpha_loss_fn)(p.log_alpha)
-            upd, alpha_opt = self.alpha_tx.update(g, state.alpha_opt)
-            p = p.replace(log_alpha=optax.apply_updates(p.log_alpha, upd))
-            metrics.update(alpha_loss=alpha_loss, alpha=self.alpha(p))
-        else:
-            alpha_opt = state.alpha_opt
 
         # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss.
         target_in = windows if self.expansion == "retrace" else batch
@@ -268,8 +297,21 @@ class ContinuousAgent:
         p = p.replace(critic=optax.apply_updates(p.critic, upd))
 
         # Actor.
-        actor_loss, ag = jax.value_and_grad(self._actor_loss)(p.policy, p, state.model_params, norm, batch, k_actor)
+        (actor_loss, logp), ag = jax.value_and_grad(self._actor_loss, has_aux=True)(
+            p.policy, p, state.model_params, norm, batch, k_actor)
         upd, policy_opt = self.policy_tx.update(ag, state.policy_opt)
+
+        # Temperature (SAC), brax form ``alpha (-log pi(a|s) - target entropy)`` with log pi of the
+        # actor's own samples (same policy parameters, so no second forward pass).
+        alpha_opt = state.alpha_opt
+        if self.sac:
+            def alpha_loss_fn(log_alpha):
+                return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-logp - self.target_entropy))
+
+            alpha_loss, g = jax.value_and_grad(alpha_loss_fn)(p.log_alpha)
+            a_upd, alpha_opt = self.alpha_tx.update(g, state.alpha_opt)
+            p = p.replace(log_alpha=optax.apply_updates(p.log_alpha, a_upd))
+            metrics.update(alpha_loss=alpha_loss, alpha=self.alpha(p))
         p = p.replace(policy=optax.apply_updates(p.policy, upd))
 
         # Targets (DDPG: both networks, same tau).

@@ -137,8 +137,13 @@ class Train:
         n = self.config.num_envs
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, n))
         agent = self.agent.init(k_agent, self.env.obs_shape)
-        action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k_row, n))
-        example = self._row(env_state, action, extras, jax.vmap(self.env.step)(env_state, action))
+        # The replay's row layout, from shapes alone (no second copy of the simulator to compile).
+        def row_of(state, k):
+            action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k, n))
+            return self._row(state, action, extras, jax.vmap(self.env.step)(state, action))
+
+        shapes = jax.eval_shape(row_of, env_state, k_row)
+        example = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         return RunnerState(
             agent=agent, norm=Normalizer.create(self.env.obs_shape),
             replay=rb.init(example, self.capacity), env_state=env_state,
@@ -212,6 +217,11 @@ class Train:
             action, extras = jax.vmap(lambda o, kk: self.agent.act(rs.agent, rs.norm, o, kk, rs.step))(
                 rs.env_state.obs, jax.random.split(k_act, n))
             rs, _, finished, done = self._env_step(rs.replace(key=key), action, extras, k_reset)
+            if hasattr(self.agent, "model_step") and getattr(self.agent, "learned_model", False):
+                k_upd, k_model = jax.random.split(k_upd)
+                model_state, model_metrics = self.agent.model_step(rs.agent, rs.norm, rs.replay, k_model, rs.step)
+                rs = rs.replace(agent=tree_where(rs.reason == 0, model_state, rs.agent))
+                del model_metrics  # the model reports its quality through interval_metrics
             (rs, acc, count), _ = jax.lax.scan(update_body, (rs, acc, count),
                                                jax.random.split(k_upd, sch.updates_per_step))
             return (rs, acc, count, ret_sum + finished, ep_count + done), None
@@ -229,6 +239,13 @@ class Train:
             key, k = jax.random.split(rs.key)
             rs = rs.replace(key=key)
             metrics.update(self.agent.interval_metrics(rs.agent, rs.norm, rs.replay, k))
+        if self.config.target_analysis is not None:  # Q3: the target distributions at this checkpoint
+            from dimreturn import target_analysis
+
+            key, k = jax.random.split(rs.key)
+            rs = rs.replace(key=key)
+            metrics.update(target_analysis.measure(self.agent, Oracle(self.env), rs.agent, rs.norm, rs.replay, k,
+                                                   self.config.target_analysis, self.config.gamma))
         metrics["step"] = rs.step
         return rs, metrics
 

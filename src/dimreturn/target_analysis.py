@@ -1,0 +1,116 @@
+"""Q3 of the paper: how the horizon shapes the distribution of ``Q^H`` targets.
+
+At a checkpoint of a SAC (or DDPG) run, for replayed pairs ``(s, a)``: ``P`` particles of the
+H-step target ``Q^H(s, a)`` (``eq:n_step_q``, oracle rollouts of the current policy, target
+critic at ``s_H``) for every horizon, against ``P`` particles of the Monte Carlo return
+``Q^inf(s, a)`` (rollouts of ``mc_horizon`` steps, no bootstrap). Reported per horizon, averaged
+over the pairs: the Wasserstein-1 distance between the two particle sets, and the mean and
+variance over particles of the targets (``fig:sac_h_target_wasserstein`` rows 2-4).
+
+Every H shares one set of rollouts (``Q^H`` for all H are prefixes of one ``max(H)``-step
+trajectory, as ``eq:n_step_q`` reads them); the Monte Carlo particles are independent
+rollouts, so target and reference samples are not coupled.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from dimreturn import replay as rb
+from dimreturn.config import TargetAnalysis
+from dimreturn.estimators import n_step_return
+from dimreturn.models import Oracle, rollout
+
+
+def wasserstein_1(x: jax.Array, y: jax.Array) -> jax.Array:
+    """W1 between two empirical distributions of equally many particles: mean |sorted x - sorted y|."""
+    return jnp.mean(jnp.abs(jnp.sort(x) - jnp.sort(y)))
+
+
+def measure(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, replay: rb.Replay, key: jax.Array,
+            spec: TargetAnalysis, gamma: float) -> dict[str, jax.Array]:
+    """The Q3 statistics at one checkpoint (one seed) on ``spec.samples`` replayed ``(s, a)``;
+    the replay must keep snapshots of ``s``."""
+    k_batch, k_roll = jax.random.split(key)
+    batch = rb.sample(replay, k_batch, spec.samples)
+    return measure_batch(agent, oracle, agent_state, norm, batch, k_roll, spec, gamma)
+
+
+def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch: dict, key: jax.Array,
+                  spec: TargetAnalysis, gamma: float) -> dict[str, jax.Array]:
+    """:func:`measure` on given pairs: ``batch`` has ``obs``, ``action``, ``snapshot`` ``[N, ...]``."""
+    params = agent_state.params
+    max_h = max(spec.horizons)
+    k_roll = key
+    n = batch["obs"].shape[0]
+
+    def policy(obs, k):
+        a, ent = agent._target_action(params, norm(obs), k) if agent.sac else (
+            jnp.tanh(agent.policy_net.apply(params.policy, norm(obs))), jnp.zeros(()))
+        return a, ent
+
+    def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
+        return agent._value(params, params.target_critic, norm, obs, k)
+
+    def first_step(snapshot, action, k):
+        """The replayed action from the restored s, then the policy (state, obs, r_0, d_0)."""
+        state = oracle.start(snapshot, None, k)
+        nxt, obs, r0, d0 = oracle.step(None, state, action, k)
+        return nxt, obs, r0, d0
+
+    def targets(snapshot, action, k):
+        """Q^H(s, a) for every H in spec.horizons, one particle."""
+        k_start, k_ro, k_v = jax.random.split(k, 3)
+        s1, obs1, r0, d0 = first_step(snapshot, action, k_start)
+        ro = rollout(oracle, None, s1, obs1, policy, max_h - 1, k_ro, done=d0) if max_h > 1 else None
+        out = []
+        for h in spec.horizons:
+            if h == 0:  # Q^0 := Q^pi, the critic itself: filled in by per_sample
+                out.append(jnp.zeros(()))
+                continue
+            rewards = jnp.concatenate([r0[None], ro.rewards[:h - 1]]) if h > 1 else r0[None]
+            ents = jnp.concatenate([jnp.zeros((1,)), ro.entropies[:h - 1]]) if h > 1 else jnp.zeros((1,))
+            terms = jnp.concatenate([d0[None], ro.terminated[:h - 1]]) if h > 1 else d0[None]
+            s_h = ro.obs[h - 1] if h > 1 else obs1
+            out.append(n_step_return(rewards, ents, terms, value(s_h, jax.random.fold_in(k_v, h)), gamma))
+        return jnp.stack(out)
+
+    def monte_carlo(snapshot, action, k):
+        """sum_{t < T} gamma^t (r_t - alpha log pi_t), a_0 = the replayed action, T = mc_horizon."""
+        k_start, k_ro = jax.random.split(k)
+        s1, obs1, r0, d0 = first_step(snapshot, action, k_start)
+        ro = rollout(oracle, None, s1, obs1, policy, spec.mc_horizon - 1, k_ro, done=d0)
+        return n_step_return(jnp.concatenate([r0[None], ro.rewards]),
+                             jnp.concatenate([jnp.zeros((1,)), ro.entropies]),
+                             jnp.concatenate([d0[None], ro.terminated]), jnp.zeros(()), gamma)
+
+    def per_sample(obs, snapshot, action, k):
+        k_t, k_mc = jax.random.split(k)
+        keys_t = jax.random.split(k_t, spec.particles)
+        q_h = jax.vmap(lambda kk: targets(snapshot, action, kk))(keys_t)  # [P, len(horizons)]
+        q0 = agent.critic_net.apply(params.target_critic, norm(obs), action).min(-1)
+        q_h = jnp.where(jnp.asarray(spec.horizons) == 0, q0, q_h)
+        q_mc = jax.vmap(lambda kk: monte_carlo(snapshot, action, kk))(jax.random.split(k_mc, spec.particles))
+        w = jax.vmap(lambda col: wasserstein_1(col, q_mc), in_axes=1)(q_h)
+        return w, q_h.mean(0), q_h.var(0), q_mc.mean(), q_mc.var()
+
+    chunk = min(spec.chunk, n)
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:pad]]) if pad else x,
+                                    {"obs": batch["obs"], "snapshot": batch["snapshot"], "action": batch["action"]})
+    keys = jax.random.split(k_roll, n_chunks * chunk)
+    chunks = jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]),
+                                    (padded["obs"], padded["snapshot"], padded["action"], keys))
+    out = jax.lax.map(lambda c: jax.vmap(per_sample)(*c), chunks)
+    w, mean, var, mc_mean, mc_var = jax.tree_util.tree_map(
+        lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n].mean(0), out)
+    metrics = {"mc_return_mean": mc_mean, "mc_return_var": mc_var}
+    for i, h in enumerate(spec.horizons):
+        metrics[f"wasserstein_h{h}"] = w[i]
+        metrics[f"target_mean_h{h}"] = mean[i]
+        metrics[f"target_var_h{h}"] = var[i]
+    return metrics
