@@ -69,7 +69,7 @@ class FakeRun:
         tag = f"{config.key}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
         (folder / f"{tag}.start").touch()
         if self.block_at is not None and len(list(folder.glob("*.start"))) == self.block_at:
-            (folder / "blocked").touch()
+            (folder / "blocked").write_text(str(os.getpid()))
             while True:  # until the test kills this process
                 time.sleep(3600)
         if config.horizon in self.die_horizons:

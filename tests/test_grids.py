@@ -2,7 +2,7 @@
 
 import pytest
 
-from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config
+from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config, TargetAnalysis
 from dimreturn.grids import GRIDS, Grid, get_grid
 
 
@@ -13,16 +13,16 @@ def keys(configs):
 # Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0).
 EXPECTED = {
     ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): 2 * (1 + 5 * 3),
-    ("sac_main", "smoke"): 1 * (1 + 5 * 2),
-    ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 32, ("ddpg_main", "smoke"): 11,
+    ("sac_main", "smoke"): 1 * (1 + 5 * 1),
+    ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 32, ("ddpg_main", "smoke"): 6,
     ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 2 * (1 + 2 * 3),
-    ("dqn_main", "smoke"): 2 * (1 + 2 * 2),
+    ("dqn_main", "smoke"): 2 * (1 + 2 * 1),
     ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 2 * (1 + 4 * 3),
-    ("sac_particles", "smoke"): 1 + 4 * 2,
+    ("sac_particles", "smoke"): 1 + 4 * 1,
     ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 3),
     ("discount", "smoke"): 2 * (1 + 2 * 1),
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 2, ("target_analysis", "smoke"): 1,
-    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 2 * 32, ("gradients", "smoke"): 2 * 11,
+    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 2 * 32, ("gradients", "smoke"): 2 * 6,
 }
 
 
@@ -84,8 +84,17 @@ def test_discount_grid_gammas_and_shared_points():
 def test_shared_grids_reuse_records():
     sac, ddpg = keys(GRIDS["sac_main"].configs("paper")), keys(GRIDS["ddpg_main"].configs("paper"))
     assert keys(GRIDS["gradients"].configs("paper")) == sac | ddpg
-    targets = GRIDS["target_analysis"].configs("paper")
-    assert keys(targets) <= sac and all(c.method == "sac" and c.horizon == 0 for c in targets)
+
+
+
+def test_target_analysis_runs_are_sac_baselines_that_measure_targets():
+    for budget in ("smoke", "quick", "paper"):
+        targets = GRIDS["target_analysis"].configs(budget)
+        assert all(c.method == "sac" and c.horizon == 0 for c in targets)
+        assert all(c.target_analysis == TargetAnalysis.for_budget(budget) for c in targets)
+        plain = {c.replace(target_analysis=None).key for c in targets}
+        assert plain <= keys(GRIDS["sac_main"].configs(budget))  # the same runs, plus the analysis
+        assert not keys(targets) & keys(GRIDS["sac_main"].configs(budget))  # stored apart
 
 
 @pytest.mark.parametrize("name", sorted(GRIDS))
@@ -127,7 +136,7 @@ def test_overrides_replace_the_budget_choice():
         ("hopper", "sac", 0, 2), ("hopper", "sac-retrace", 30, 2)]
     assert grid.configs("paper", envs="hopper") == grid.configs("paper", envs=["hopper"])
     # The grid's order whatever the override's order, and no duplicates.
-    assert [c.horizon for c in grid.configs("smoke", horizons=[3, 0, 3], methods=["retrace"])] == [0, 3]
+    assert [c.horizon for c in grid.configs("smoke", horizons=[3, 0, 1, 3], methods=["retrace"])] == [0, 1, 3]
 
 
 @pytest.mark.parametrize("overrides,field,allowed", [

@@ -247,6 +247,7 @@ def test_load_grid_returns_tidy_curves_and_the_missing(tmp_path):
 
 
 def test_load_grid_of_an_empty_store(tmp_path):
-    curves, missing = Store(tmp_path).load_grid("dqn_main", "smoke")
+    curves, missing = Store(tmp_path / "none").load_grid("dqn_main", "smoke")
+    assert not (tmp_path / "none").exists()  # reading creates nothing
     assert curves.empty and list(curves.columns) == [*ID_COLUMNS, "seed", "step"]
-    assert len(missing) == 10
+    assert len(missing) == len(GRIDS["dqn_main"].configs("smoke"))

@@ -22,14 +22,15 @@ import pytest
 from dimreturn import sweep as sweep_module
 from dimreturn.grids import GRIDS
 from dimreturn.store import CorruptRecordWarning, Store
-from dimreturn.sweep import ClusterOptions, add_sweep_parser, describe, sweep, sweep_main
+from dimreturn.sweep import ClusterOptions, add_sweep_parser, describe, sweep
 
 from sweep_fakes import FakeRun, markers
 
 TESTS = Path(__file__).parent
-SMOKE = GRIDS["sac_main"].configs("smoke")  # 11 runs on inverted_pendulum
+H = [0, 1, 3]  # the tests' horizons, whatever the smoke budget keeps
+SMOKE = GRIDS["sac_main"].configs("smoke", horizons=H)  # 11 runs on inverted_pendulum
 TWO_METHODS = ["ce-oracle", "retrace"]
-SMOKE_TWO = GRIDS["sac_main"].configs("smoke", methods=TWO_METHODS)  # 5 runs
+SMOKE_TWO = GRIDS["sac_main"].configs("smoke", horizons=H, methods=TWO_METHODS)  # 5 runs
 
 
 def counts(folder, phase):
@@ -38,6 +39,7 @@ def counts(folder, phase):
 
 def run(tmp_path, **kw):
     kw.setdefault("run_fn", FakeRun(str(tmp_path / "markers")))
+    kw.setdefault("horizons", H)
     return sweep("sac_main", "smoke", results=tmp_path / "results", compilation_cache=False, progress=False, **kw)
 
 
@@ -122,7 +124,7 @@ sys.path.insert(0, {tests!r})
 from sweep_fakes import FakeRun
 from dimreturn.sweep import sweep
 summary = sweep("sac_main", "smoke", results={results!r}, jobs={jobs}, compilation_cache=False, progress=False,
-                methods={methods!r}, run_fn=FakeRun({markers!r}, seconds={seconds}, block_at={block_at}))
+                horizons=[0, 1, 3], methods={methods!r}, run_fn=FakeRun({markers!r}, seconds={seconds}, block_at={block_at}))
 sys.exit(0 if summary.ok else 1)
 """
 
@@ -239,9 +241,10 @@ def slurm_up():
 @pytest.mark.skipif(not slurm_up(), reason="no SLURM cluster answers here (bring one up with .ci/slurm/up.sh)")
 def test_slurm_executor_runs_a_job_array_into_the_store(tmp_path, monkeypatch):
     importable_fakes(monkeypatch)
-    options = ClusterOptions(gpus_per_task=0, cpus_per_task=1, mem_gb=0.5, timeout_min=10, poll_s=0.5)
-    configs = GRIDS["dqn_main"].configs("smoke", envs=["breakout"])
-    summary = sweep("dqn_main", "smoke", envs=["breakout"], executor="slurm", results=tmp_path / "results",
+    options = ClusterOptions(gpus_per_task=0, cpus_per_task=1, mem_gb=0.5, timeout_min=10, poll_s=0.5,
+                             result_grace_s=3)
+    configs = GRIDS["dqn_main"].configs("smoke", envs=["breakout"], horizons=H)
+    summary = sweep("dqn_main", "smoke", envs=["breakout"], horizons=H, executor="slurm", results=tmp_path / "results",
                     run_fn=FakeRun(str(tmp_path / "m"), fail_horizons=(3,), die_horizons=(1,)), cluster=options,
                     compilation_cache=False, progress=False)
     assert {o.key for o in summary.done} == {c.key for c in configs if c.horizon == 0}
@@ -254,8 +257,8 @@ def test_slurm_executor_runs_a_job_array_into_the_store(tmp_path, monkeypatch):
     store = Store(tmp_path / "results")
     for outcome in summary.done:
         prov = json.loads((store.root / outcome.key / "provenance.json").read_text())
-        assert prov["slurm_job"] is not None and prov["key"] == outcome.key
-    again = sweep("dqn_main", "smoke", envs=["breakout"], executor="slurm", results=tmp_path / "results",
+        assert prov["slurm_job"] == outcome.job_id and prov["key"] == outcome.key  # ran as that array task
+    again = sweep("dqn_main", "smoke", envs=["breakout"], horizons=H, executor="slurm", results=tmp_path / "results",
                   run_fn=FakeRun(str(tmp_path / "m")), cluster=options, compilation_cache=False, progress=False)
     assert again.ok and {o.key for o in again.done} == {c.key for c in configs if c.horizon > 0}
     assert counts(tmp_path / "m", "end") == {c.key: 1 for c in configs}
@@ -269,13 +272,14 @@ def test_slurm_parameters_ask_for_a_gpu_per_task_by_default():
 
 
 def test_a_preempted_task_is_requeued_and_completes(tmp_path, monkeypatch):
-    # What SLURM does on preemption (signal, requeue), through submitit's local executor.
+    # SLURM signals a preempted task (USR2, as submitit asks); submitit's handler in the task
+    # calls ClusterTask.checkpoint and requeues. Here through submitit's local executor.
     import submitit
 
     importable_fakes(monkeypatch)
     config = SMOKE[0]
     executor = submitit.AutoExecutor(folder=tmp_path / "jobs" / "%j", cluster="local")
-    executor.update_parameters(**ClusterOptions(gpus_per_task=0, timeout_min=5).parameters("local", "preempted"))
+    executor.update_parameters(**ClusterOptions(gpus_per_task=0, timeout_min=60).parameters("local", "preempted"))
     task = functools.partial(sweep_module.run_and_store, results=str(tmp_path / "results"),
                              run_fn=FakeRun(str(tmp_path / "m"), block_at=1), compilation_cache=False)
     job = executor.submit(sweep_module.ClusterTask(task), config)
@@ -283,7 +287,7 @@ def test_a_preempted_task_is_requeued_and_completes(tmp_path, monkeypatch):
     while not (tmp_path / "m" / "blocked").exists():
         assert time.monotonic() < deadline and not job.done(), job.stderr()
         time.sleep(0.05)
-    job._interrupt()  # the preemption signal submitit's job handler turns into a requeue
+    os.kill(int((tmp_path / "m" / "blocked").read_text()), signal.SIGUSR2)
     outcome = job.result()
     assert outcome.status == "done" and outcome.key == config.key
     assert counts(tmp_path / "m", "start")[config.key] == 2 and counts(tmp_path / "m", "end")[config.key] == 1
@@ -346,7 +350,7 @@ def test_cli_sweeps_resumes_and_lists(tmp_path, capsys):
     assert cli("dqn_main", "--dry-run", "--budget", "smoke", "--results", results, "--seeds", "3") == 0
     listed = capsys.readouterr().out.splitlines()
     assert sum(line.startswith("stored ") for line in listed) == 3
-    assert sum(line.startswith("missing") for line in listed) == 7
+    assert sum(line.startswith("missing") for line in listed) == len(GRIDS["dqn_main"].configs("smoke")) - 3
     assert f"stored   {describe(configs[0])}" in listed
 
 

@@ -29,8 +29,8 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--env", required=True, choices=ENVS)
     p.add_argument("--agent", default="sac", choices=AGENTS)
     p.add_argument("--expansion", default="none", choices=EXPANSIONS)
-    p.add_argument("--model", default="oracle", choices=MODELS,
-                   help="dynamics model of critic/actor expansion (ignored otherwise)")
+    p.add_argument("--model", default=None, choices=MODELS,
+                   help="dynamics model of critic/actor expansion (default oracle; not allowed with others)")
     p.add_argument("--horizon", type=_nonneg_int("horizon"), default=0)
     p.add_argument("--particles", type=_nonneg_int("particles"), default=1)
     p.add_argument("--gamma", type=float, default=None, help="discount (default: the env's paper preset)")
@@ -45,7 +45,7 @@ def run_main(args: argparse.Namespace) -> int:
     from dimreturn.config import Config
 
     try:
-        model = args.model if args.expansion in ("critic", "actor") else None
+        model = args.model or ("oracle" if args.expansion in ("critic", "actor") else None)
         config = Config(env=args.env, agent=args.agent, expansion=args.expansion, model=model,
                         horizon=args.horizon, particles=args.particles, gamma=args.gamma,
                         seeds=args.seeds, budget=args.budget)

@@ -1,10 +1,10 @@
 """One compiled program per config: warm-up, collection, replay, updates, evaluation.
 
-``make_train(config)`` builds everything static (env, model, agent) and returns a
-:class:`Train` whose ``program(keys)`` is a pure function of one PRNG key per seed. All seeds
-are ``vmap``-ped into the same program; the loop over log intervals is a ``lax.scan`` whose
-body is the vmapped per-seed interval, so a host callback outside the vmap reports progress
-once per interval (never per step).
+:class:`Train` builds everything static (env, model, agent) once per config; its programs are
+pure functions of one PRNG key per seed, with all seeds ``vmap``-ped into the same program:
+``start`` (init and warm-up) and ``advance`` (one log interval, a ``lax.scan`` over env steps
+and updates). The host sees the carry once per interval (progress bar, early stop when every
+seed diverged), never per step.
 
 Per interval and seed: ``steps_per_interval`` vectorised env steps, each followed by
 ``num_envs * updates_per_step`` gradient updates (one per collected transition), then an
@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -104,7 +104,6 @@ class Train:
         self.agent = make_agent(config, self.env, self.model)
         self.schedule = schedule(config)
         self.capacity = max(1, config.max_replay // config.num_envs)
-        self._callback: Callable[[int, np.ndarray, np.ndarray], None] | None = None
 
     # ----- pieces of one seed ---------------------------------------------------------------
     def _row(self, state: EnvState, action, extras, nxt: EnvState) -> dict:
@@ -253,49 +252,59 @@ class Train:
         _, metrics = jax.eval_shape(lambda r: self.agent.update(r.agent, r.norm, r.replay, r.key, r.step), rs)
         return {k: jnp.zeros(v.shape, v.dtype) for k, v in metrics.items()}
 
-    # ----- the whole program ---------------------------------------------------------------
-    def program(self, keys: jax.Array) -> tuple[RunnerState, dict]:
-        """All seeds, start to end. ``keys``: ``[seeds, 2]``. Returns final states and metrics
-        ``{name: [num_intervals, seeds]}``."""
+    # ----- the whole run ---------------------------------------------------------------------
+    def start(self, keys: jax.Array) -> RunnerState:
+        """All seeds (``keys``: ``[seeds, 2]``) initialised and warmed up."""
         rs = jax.vmap(self.init, axis_name=SEED_AXIS)(keys)
-        rs = jax.vmap(self.warmup, axis_name=SEED_AXIS)(rs)
+        return jax.vmap(self.warmup, axis_name=SEED_AXIS)(rs)
 
-        def body(rs, i):
-            rs, metrics = jax.vmap(self.interval, axis_name=SEED_AXIS)(rs)
-            if self._callback is not None:
-                jax.debug.callback(self._callback, i, metrics["step"], metrics["eval_return"], ordered=True)
-            return rs, metrics
+    def advance(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        """One log interval of all seeds; metrics ``{name: [seeds]}``."""
+        return jax.vmap(self.interval, axis_name=SEED_AXIS)(rs)
 
-        return jax.lax.scan(body, rs, jnp.arange(self.schedule.num_intervals))
+    def compile(self, keys: jax.Array):
+        """The run's two executables, ``start`` and ``advance``, compiled once each.
+
+        The run is a Python loop over log intervals of the compiled ``advance`` (a ``lax.scan``
+        over env steps and updates): the host sees the carry once per interval, which is where
+        the progress bar updates, and the executables hold no host callback, so JAX's
+        persistent compilation cache can keep them for the next run of the same config.
+        """
+        start = jax.jit(self.start).lower(keys).compile()
+        shapes = jax.eval_shape(self.start, keys)
+        advance = jax.jit(self.advance, donate_argnums=0).lower(shapes).compile()
+        return start, advance
 
     def run(self, seed_offset: int = 0, progress: bool = True) -> RunResult:
         """Compile, run and collect a :class:`RunResult` (compile and run time measured apart)."""
         cfg = self.config
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed_offset, seed_offset + cfg.seeds))
+        t0 = time.perf_counter()
+        start, advance = self.compile(keys)
+        compile_s = time.perf_counter() - t0
         bar = None
         if progress:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=cfg.total_steps, desc=f"{cfg.env} {cfg.method} H={cfg.horizon}",
                        unit="step", leave=False, dynamic_ncols=True)
-
-            def callback(i, steps, returns):
-                bar.n = int(np.max(steps))
-                bar.set_postfix(eval_return=f"{np.nanmean(returns):.1f}")
-                bar.refresh()
-
-            self._callback = callback
         t0 = time.perf_counter()
-        compiled = jax.jit(self.program).lower(keys).compile()
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        final, metrics = compiled(keys)
-        metrics = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(metrics))
+        rs = start(keys)
+        history = []
+        for _ in range(self.schedule.num_intervals):
+            rs, metrics = advance(rs)
+            metrics = jax.tree_util.tree_map(np.asarray, metrics)
+            history.append(metrics)
+            if bar is not None:
+                bar.n = int(metrics["step"].max())
+                bar.set_postfix(eval_return=f"{np.nanmean(metrics['eval_return']):.1f}", refresh=True)
+            if np.all(np.asarray(rs.reason) > 0):  # every seed diverged: nothing left to learn
+                break
         run_s = time.perf_counter() - t0
         if bar is not None:
             bar.close()
-        self._callback = None
-        return self.collect(final, metrics, compile_s, run_s, seed_offset)
+        stacked = {k: np.stack([m[k] for m in history]) for k in history[0]}
+        return self.collect(rs, stacked, compile_s, run_s, seed_offset)
 
     def collect(self, final: RunnerState, metrics: dict, compile_s: float, run_s: float,
                 seed_offset: int = 0) -> RunResult:

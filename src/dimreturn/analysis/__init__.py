@@ -1,0 +1,18 @@
+"""Analysis: learning curves to the paper's statistics (:mod:`.aggregate`), figures
+(:mod:`.figures`) and tables (:mod:`.tables`); :mod:`.synthetic` makes tables of the same shape
+for tests and previews."""
+
+from dimreturn.analysis.aggregate import (
+    DIVERGED_RULES, NEVER_REACHED, aggregate_curves, baseline_rows, budget_steps, default_baseline,
+    env_curves, final_performance, final_performance_gap, interval_estimate, ipr, iqm, iqm_over_time,
+    learning_speed, nan_iqm, normalization_constants, normalize, present_methods, run_curves, select,
+    with_baseline,
+)
+
+__all__ = [
+    "DIVERGED_RULES", "NEVER_REACHED", "aggregate_curves", "baseline_rows", "budget_steps",
+    "default_baseline", "env_curves", "final_performance", "final_performance_gap",
+    "interval_estimate", "ipr", "iqm", "iqm_over_time", "learning_speed", "nan_iqm",
+    "normalization_constants", "normalize", "present_methods", "run_curves", "select",
+    "with_baseline",
+]

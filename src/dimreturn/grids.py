@@ -1,0 +1,223 @@
+"""The paper's experiment grids, one per figure, resolved under a budget into configs.
+
+A :class:`Grid` names the axes of one figure of the paper (envs, methods, horizons, discount
+factors, particles) at paper scale. :meth:`Grid.resolve` turns it into concrete
+:class:`~dimreturn.config.Config` objects at a budget: the budget's :class:`Scope` keeps the
+envs and horizons a smaller machine can afford, and the notebooks' parameter cells may
+override the axes. What a budget leaves out is said by :meth:`Grid.dropped`, so every page of
+the book can state it.
+
+``horizon = 0`` is the plain agent whatever the method (:class:`Config` canonicalises it to
+``expansion = "none"``), so every method of a grid shares one baseline run per env and gamma;
+grids that share points (``gradients`` and ``sac_main``, ``target_analysis`` and the SAC
+baselines) share the stored records, because a record's key is its config's hash.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping, Sequence
+
+from dimreturn.config import (BUDGET_NAMES, CONTINUOUS_ENVS, DISCRETE_ENVS, DQN_HORIZONS,
+                              PAPER_HORIZONS, Config, TargetAnalysis)
+
+#: A grid's method labels (the paper's rows), as (expansion, model) of the config. The label is
+#: :attr:`Config.method` without the agent: ``sac-ce-oracle`` is method ``ce-oracle`` of SAC.
+METHODS: dict[str, tuple[str, str | None]] = {
+    "ce-oracle": ("critic", "oracle"),
+    "ce-ensemble": ("critic", "ensemble"),
+    "ae-oracle": ("actor", "oracle"),
+    "ae-ensemble": ("actor", "ensemble"),
+    "retrace": ("retrace", None),
+}
+CONTINUOUS_METHODS = ("ce-oracle", "ce-ensemble", "retrace", "ae-oracle", "ae-ensemble")
+DQN_METHODS = ("ce-oracle", "retrace")
+
+
+@dataclass(frozen=True)
+class Scope:
+    """What a budget keeps of a grid; ``None`` keeps the whole axis."""
+
+    envs: tuple[str, ...] | None = None
+    horizons: tuple[int, ...] | None = None
+    gammas: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """A grid at a budget: the axes it keeps, its configs (baselines first), what it drops."""
+
+    grid: "Grid"
+    budget: str
+    envs: tuple[str, ...]
+    methods: tuple[str, ...]
+    horizons: tuple[int, ...]
+    gammas: tuple[float | None, ...]
+    seeds: int | None
+    configs: tuple[Config, ...]
+    dropped: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The runs behind one figure of the paper, at paper scale.
+
+    ``gammas = (None,)`` runs each env at its preset discount. ``particles`` gives the particles
+    per target for a method (1 if absent). ``scopes`` narrows the grid at the smaller budgets.
+    ``target_analysis``: the runs measure the Q3 target distributions at every checkpoint
+    (:class:`~dimreturn.config.TargetAnalysis` at the budget's size), which makes them
+    records of their own.
+    """
+
+    name: str
+    figure: str  # the tex labels the grid feeds
+    agents: tuple[str, ...]
+    envs: tuple[str, ...]
+    methods: tuple[str, ...]
+    horizons: tuple[int, ...]
+    gammas: tuple[float | None, ...] = (None,)
+    particles: Mapping[str, int] = field(default_factory=dict)
+    scopes: Mapping[str, Scope] = field(default_factory=dict)
+    target_analysis: bool = False
+
+    def resolve(self, budget: str, *, envs: Iterable[str] | None = None,
+                horizons: Iterable[int] | None = None, methods: Iterable[str] | None = None,
+                gammas: Iterable[float] | None = None, seeds: int | None = None) -> Resolved:
+        """The grid's configs at ``budget``.
+
+        An override replaces the budget's choice for its axis and must name values of the
+        grid (so ``envs=["hopper"]`` runs Hopper even at ``quick``); ``seeds`` replaces the
+        budget's seed count. Bad values raise :class:`ValueError` before anything runs.
+        """
+        if budget not in BUDGET_NAMES:
+            self._reject("budget", budget, BUDGET_NAMES)
+        scope = self.scopes.get(budget, Scope())
+        envs = self._choose("envs", envs, self.envs, scope.envs)
+        horizons = self._choose("horizons", horizons, self.horizons, scope.horizons)
+        methods = self._choose("methods", methods, self.methods, None)
+        gammas = self._choose("gammas", gammas, self.gammas, scope.gammas)
+        if seeds is not None and (isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1):
+            raise ValueError(f"grid '{self.name}': seeds = {seeds!r} is not allowed; allowed: an integer >= 1")
+
+        analysis = TargetAnalysis.for_budget(budget) if self.target_analysis else None
+        configs: dict[str, Config] = {}
+        for agent in self.agents:
+            for env in envs:
+                for gamma in gammas:
+                    for horizon in horizons:
+                        for method in methods:
+                            expansion, model = METHODS[method]
+                            c = Config(env=env, agent=agent, expansion=expansion if horizon else "none",
+                                       model=model, horizon=horizon,
+                                       particles=self.particles.get(method, 1) if horizon else 1,
+                                       gamma=gamma, seeds=seeds, budget=budget, target_analysis=analysis)
+                            configs.setdefault(c.key, c)
+        resolved = dict(envs=envs, methods=methods, horizons=horizons, gammas=gammas)
+        return Resolved(self, budget, envs, methods, horizons, gammas, seeds, tuple(configs.values()),
+                        tuple(self._dropped(budget, resolved, seeds, tuple(configs.values()))))
+
+    def configs(self, budget: str, **overrides) -> list[Config]:
+        """The configs of :meth:`resolve`, baselines (H = 0) first within each env."""
+        return list(self.resolve(budget, **overrides).configs)
+
+    def dropped(self, budget: str, **overrides) -> list[str]:
+        """Human-readable lines: what this budget (and the overrides) leave out of the paper's grid."""
+        return list(self.resolve(budget, **overrides).dropped)
+
+    # ----- internals -----------------------------------------------------------------------
+    def _reject(self, axis: str, value, allowed: Sequence) -> None:
+        shown = ", ".join("preset" if a is None else str(a) for a in allowed)
+        raise ValueError(f"grid '{self.name}': {axis} = {value!r} is not allowed; allowed: {shown}")
+
+    def _choose(self, axis: str, override, full: tuple, scoped: tuple | None) -> tuple:
+        if override is None:
+            return full if scoped is None else tuple(v for v in full if v in scoped)
+        if isinstance(override, (str, int, float)):
+            override = [override]
+        chosen = tuple(override)
+        for v in chosen:
+            if v not in full or isinstance(v, bool):
+                self._reject(axis, v, full)
+        if not chosen:
+            self._reject(axis, chosen, full)
+        return tuple(v for v in full if v in chosen)  # the grid's order, no duplicates
+
+    def _dropped(self, budget: str, kept: dict, seeds: int | None, configs: tuple[Config, ...]) -> list[str]:
+        lines = []
+        for axis, full in (("envs", self.envs), ("methods", self.methods),
+                           ("horizons", self.horizons), ("gammas", self.gammas)):
+            gone = [v for v in full if v not in kept[axis]]
+            if gone:
+                lines.append(f"{self.name} at {budget}: {axis} {', '.join(map(str, gone))} "
+                             f"left out (the paper has {', '.join(map(str, full))})")
+        paper_seeds = Config(env=self.envs[0], agent=self.agents[0], budget="paper").seeds
+        if configs and configs[0].seeds != paper_seeds:
+            lines.append(f"{self.name} at {budget}: {configs[0].seeds} seeds per run (the paper has {paper_seeds})")
+        if budget != "paper":
+            for env in kept["envs"]:
+                agent = self.agents[0]
+                here, paper = Config(env=env, agent=agent, budget=budget), Config(env=env, agent=agent, budget="paper")
+                if here.total_steps != paper.total_steps:
+                    lines.append(f"{self.name} at {budget}: {env} runs {here.total_steps:,} steps "
+                                 f"(the paper runs {paper.total_steps:,})")
+        return lines
+
+
+#: smoke: the baseline and one multi-step expansion (the rollout loop, masks and bootstrap all
+#: run) of every method; a run's compile dominates there, so each horizon costs a compile.
+SMOKE_HORIZONS = (0, 3)
+#: quick: the horizons a CPU affords at (near) paper scale on the small envs.
+QUICK_HORIZONS = (0, 1, 3, 5)
+
+
+def _continuous_scopes() -> dict[str, Scope]:
+    # smoke: every method's code path on the smallest env; quick: the two small envs a CPU
+    # trains at (near) paper scale.
+    return {
+        "smoke": Scope(envs=("inverted_pendulum",), horizons=SMOKE_HORIZONS),
+        "quick": Scope(envs=("inverted_pendulum", "cartpole_swingup"), horizons=QUICK_HORIZONS),
+    }
+
+
+def _grids() -> dict[str, Grid]:
+    sac = Grid("sac_main", "fig:sac_mve_ivg_retrace, fig:aggregated_final_performance, "
+               "fig:aggregated_learning_speed, tab:computation_times",
+               ("sac",), CONTINUOUS_ENVS, CONTINUOUS_METHODS, PAPER_HORIZONS,
+               scopes=_continuous_scopes())
+    ddpg = Grid("ddpg_main", "fig:ddpg_aggregated, fig:ddpg_all", ("ddpg",), CONTINUOUS_ENVS,
+                CONTINUOUS_METHODS, PAPER_HORIZONS, scopes=_continuous_scopes())
+    dqn = Grid("dqn_main", "fig:discrete_aggregated", ("dqn",), DISCRETE_ENVS, DQN_METHODS, DQN_HORIZONS,
+               # Breakout steps deterministically; Freeway draws randomness in its step, so the
+               # oracle's stored key is exercised too.
+               scopes={"smoke": Scope(envs=("breakout", "freeway"), horizons=SMOKE_HORIZONS),
+                       "quick": Scope(envs=("breakout", "freeway"), horizons=QUICK_HORIZONS)})
+    particles = Grid("sac_particles", "fig:sac_particles", ("sac",), CONTINUOUS_ENVS,
+                     ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble"), PAPER_HORIZONS,
+                     particles={"ce-oracle": 30, "ce-ensemble": 30, "ae-oracle": 10, "ae-ensemble": 10},
+                     scopes=_continuous_scopes())
+    discount = Grid("discount", "fig:different_discount", ("sac",), ("inverted_pendulum",),
+                    ("ce-oracle", "retrace"), PAPER_HORIZONS, gammas=(0.9, 0.95, 0.99),
+                    scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.9, 0.99)),
+                            "quick": Scope(horizons=QUICK_HORIZONS)})
+    # Q3: plain SAC (H = 0) runs that measure the H-step target distributions, for every H of
+    # the analysis, at each checkpoint inside the training program.
+    targets = Grid("target_analysis", "fig:sac_h_target_wasserstein", ("sac",), CONTINUOUS_ENVS,
+                   ("ce-oracle",), (0,), scopes=_continuous_scopes(), target_analysis=True)
+    # Gradient statistics are logged by every SAC and DDPG run: the union of both main grids.
+    gradients = Grid("gradients", "fig:expansion_selected_grads, fig:critic_grads_all, "
+                     "fig:actor_grads_all, fig:*_grads_all_ddpg", ("sac", "ddpg"), CONTINUOUS_ENVS,
+                     CONTINUOUS_METHODS, PAPER_HORIZONS, scopes=_continuous_scopes())
+    return {g.name: g for g in (sac, dqn, ddpg, particles, discount, targets, gradients)}
+
+
+#: Every named grid, by name.
+GRIDS: dict[str, Grid] = _grids()
+
+
+def get_grid(grid: str | Grid) -> Grid:
+    """The named grid (a :class:`Grid` passes through); unknown names raise :class:`ValueError`."""
+    if isinstance(grid, Grid):
+        return grid
+    if grid not in GRIDS:
+        raise ValueError(f"unknown grid {grid!r}; allowed: {', '.join(GRIDS)}")
+    return GRIDS[grid]

@@ -1,0 +1,335 @@
+"""The results store: one directory per run, keyed by the hash of its config.
+
+::
+
+    root/<key>/config.json        the canonical config (Config.to_dict)
+    root/<key>/metrics.parquet    tidy curves: seed, step, one column per metric
+    root/<key>/provenance.json    key, schema version, budget, timings, seed fates, code version,
+                                  packages, device (see dimreturn.provenance)
+    root/<key>/extras.npz         optional: arrays the run returned in RunResult.extras
+    root/.tmp/                    records being written
+    root/.corrupt/<key>-<time>/   records that failed validation, moved aside (never deleted)
+    root/failures/<key>-<time>.log  tracebacks of runs that raised
+
+A record is written whole into ``.tmp`` (every file and the directory fsynced) and then renamed
+into place, so a reader, a killed sweep or a second writer never sees half a record. A record
+that does not validate (its key does not match its config, an old schema, a file missing or
+unreadable, curves that make no sense) is reported, moved aside and treated as missing, so the
+sweep runs it again.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+import traceback
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from dimreturn.config import SCHEMA_VERSION, Config
+from dimreturn.records import RunResult, SeedFate
+
+CONFIG_FILE, METRICS_FILE, PROVENANCE_FILE, EXTRAS_FILE = (
+    "config.json", "metrics.parquet", "provenance.json", "extras.npz")
+REQUIRED_FILES = (CONFIG_FILE, METRICS_FILE, PROVENANCE_FILE)
+#: The config fields that identify a curve in :meth:`Store.load_grid`'s table.
+ID_COLUMNS = ("key", "method", "env", "agent", "expansion", "model", "horizon", "particles", "gamma", "budget")
+_KEY = re.compile(r"^[0-9a-f]{16}$")
+
+
+class CorruptRecordWarning(UserWarning):
+    """A stored record failed validation; it was moved aside and will be rerun."""
+
+
+@dataclass(frozen=True)
+class Quarantined:
+    key: str
+    moved_to: Path
+    problems: tuple[str, ...]
+
+
+class Loaded(NamedTuple):
+    """:meth:`Store.load_grid`'s answer: the tidy curves and the configs not (validly) stored."""
+
+    curves: pd.DataFrame
+    missing: list[Config]
+
+
+def _stamp() -> str:
+    return time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + f"-{os.getpid()}-{time.monotonic_ns() % 10**9:09d}"
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write(path: Path, write) -> None:
+    """Write a file through ``write(fileobj)`` and fsync it."""
+    with open(path, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _json_bytes(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n").encode()
+
+
+def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
+    flat = {}
+    for name, value in tree.items():
+        path = f"{prefix}{name}"
+        if "/" in str(name):
+            raise ValueError(f"extras key {path!r}: '/' separates nesting levels, it cannot be in a name")
+        if isinstance(value, Mapping):
+            flat.update(_flatten(value, path + "/"))
+        else:
+            array = np.asarray(value)
+            if array.dtype == object:
+                raise TypeError(f"extras[{path!r}] is not an array or a number (got {type(value).__name__})")
+            flat[path] = array
+    return flat
+
+
+def _unflatten(flat: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for path, value in flat.items():
+        *parents, leaf = path.split("/")
+        node = tree
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return tree
+
+
+class Store:
+    """A directory of run records, one per :attr:`Config.key`. Safe for concurrent writers."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)  # created by the first write; reading a missing store finds nothing
+        #: Records this object found invalid and moved aside, in order.
+        self.quarantined: list[Quarantined] = []
+
+    def path(self, config: Config) -> Path:
+        return self.root / config.key
+
+    def keys(self) -> list[str]:
+        """Keys of the record directories present (valid or not)."""
+        if not self.root.is_dir():
+            return []
+        return sorted(p.name for p in self.root.iterdir() if _KEY.match(p.name) and p.is_dir())
+
+    # ----- reading -------------------------------------------------------------------------
+    def problems(self, key: str) -> list[str]:
+        """Why the record under ``key`` is not a complete, current record; [] if it is.
+
+        Reads every file; moves nothing (:meth:`has` and :meth:`load` act on the answer).
+        """
+        return self._read(key)[0]
+
+    def has(self, config: Config) -> bool:
+        """Whether a complete, valid record of ``config`` is stored. An invalid one is moved aside."""
+        return self._checked(config.key) is not None
+
+    def load(self, config: Config) -> RunResult | None:
+        """The stored run of ``config``, or None if there is no valid record (an invalid one is moved aside)."""
+        record = self._checked(config.key)
+        if record is None:
+            return None
+        prov = record["provenance"]
+        return RunResult(config=record["config"], metrics=record["metrics"],
+                         seeds=[SeedFate(**s) for s in prov["seeds"]],
+                         compile_s=prov["compile_s"], run_s=prov["run_s"], extras=record["extras"])
+
+    def provenance(self, config: Config) -> dict[str, Any]:
+        """The record's provenance.json (read as is; call :meth:`has` first to validate)."""
+        return json.loads((self.path(config) / PROVENANCE_FILE).read_text())
+
+    def load_grid(self, grid, budget: str, **overrides) -> Loaded:
+        """All stored curves of a grid at a budget as one tidy table, and the configs missing.
+
+        Columns: :data:`ID_COLUMNS`, then ``seed``, ``step`` and the metric columns.
+        ``grid`` is a :class:`~dimreturn.grids.Grid` or its name; ``overrides`` as for
+        :meth:`~dimreturn.grids.Grid.resolve`.
+        """
+        from dimreturn.grids import get_grid
+
+        tables, missing = [], []
+        for config in get_grid(grid).resolve(budget, **overrides).configs:
+            result = self.load(config)
+            if result is None:
+                missing.append(config)
+                continue
+            ids = {name: getattr(config, name) for name in ID_COLUMNS}
+            tables.append(result.metrics.assign(**ids))
+        if not tables:
+            return Loaded(pd.DataFrame(columns=[*ID_COLUMNS, "seed", "step"]), missing)
+        curves = pd.concat(tables, ignore_index=True)
+        metrics = [c for c in curves.columns if c not in ID_COLUMNS and c not in ("seed", "step")]
+        return Loaded(curves[[*ID_COLUMNS, "seed", "step", *metrics]], missing)
+
+    # ----- writing -------------------------------------------------------------------------
+    def save(self, result: RunResult, provenance: Mapping[str, Any] | None = None) -> Path:
+        """Store a run atomically and return its directory.
+
+        If a valid record of the same key already exists (a second writer finished first, a
+        requeued task) that one is kept and this result is discarded.
+        """
+        config = result.config
+        key = config.key
+        problems = _metrics_problems(result.metrics, config)
+        if problems:
+            raise ValueError(f"refusing to store run {key} ({config.method}, {config.env}): {'; '.join(problems)}")
+        extras = _flatten(result.extras) if result.extras else {}
+        prov = dict(provenance or {})
+        prov.update(key=key, schema_version=SCHEMA_VERSION, budget=config.budget, method=config.method,
+                    compile_s=float(result.compile_s), run_s=float(result.run_s),
+                    seeds=[s.to_dict() for s in result.seeds], extras=sorted(extras))
+        prov.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()))
+
+        staging = self.root / ".tmp"
+        staging.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{key}-", dir=staging))
+        try:
+            _write(tmp / CONFIG_FILE, lambda f: f.write(_json_bytes(config.to_dict())))
+            _write(tmp / METRICS_FILE, lambda f: result.metrics.to_parquet(f, index=False))
+            if extras:
+                _write(tmp / EXTRAS_FILE, lambda f: np.savez(f, **extras))
+            _write(tmp / PROVENANCE_FILE, lambda f: f.write(_json_bytes(prov)))
+            os.chmod(tmp, 0o755)
+            _fsync_dir(tmp)
+            final = self.root / key
+            for _ in range(3):
+                try:
+                    os.rename(tmp, final)
+                    _fsync_dir(self.root)
+                    return final
+                except OSError as e:
+                    if e.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                        raise
+                if self._checked(key) is not None:  # someone else's complete record: keep it
+                    shutil.rmtree(tmp)
+                    return final
+            raise RuntimeError(f"could not place record {key}: {final} keeps reappearing invalid")
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
+    def record_failure(self, config: Config, error: BaseException | str) -> Path:
+        """Keep a failed run's config and traceback in ``failures/``; return the log's path."""
+        text = error if isinstance(error, str) else "".join(
+            traceback.format_exception(type(error), error, error.__traceback__))
+        folder = self.root / "failures"
+        folder.mkdir(parents=True, exist_ok=True)
+        log = folder / f"{config.key}-{_stamp()}.log"
+        body = f"run {config.key} ({config.method}, {config.env}, H={config.horizon})\n{config.to_json()}\n\n{text}"
+        tmp = folder / f".{log.name}.tmp"
+        _write(tmp, lambda f: f.write(body.encode()))
+        os.rename(tmp, log)
+        return log
+
+    # ----- internals -----------------------------------------------------------------------
+    def _read(self, key: str) -> tuple[list[str], dict[str, Any]]:
+        """(problems, parts): every file of the record read and checked; parts only if no problems."""
+        where = self.root / key
+        if not where.is_dir():
+            return ["no record"], {}
+        missing = [f for f in REQUIRED_FILES if not (where / f).is_file()]
+        if missing:
+            return [f"missing {', '.join(missing)}"], {}
+        try:
+            config = Config.from_dict(json.loads((where / CONFIG_FILE).read_text()))
+        except (OSError, ValueError, TypeError) as e:
+            return [f"{CONFIG_FILE} unreadable or invalid: {e}"], {}
+        problems = []
+        if config.key != key:
+            problems.append(f"{CONFIG_FILE} hashes to key {config.key}, not to its directory name {key}")
+        try:
+            prov = json.loads((where / PROVENANCE_FILE).read_text())
+        except (OSError, ValueError) as e:
+            return problems + [f"{PROVENANCE_FILE} unreadable: {e}"], {}
+        if prov.get("schema_version") != SCHEMA_VERSION:
+            problems.append(f"schema version {prov.get('schema_version')!r}, current is {SCHEMA_VERSION}")
+        if prov.get("key") != key:
+            problems.append(f"{PROVENANCE_FILE} names key {prov.get('key')!r}")
+        fates = prov.get("seeds") or []
+        if len(fates) != config.seeds:
+            problems.append(f"{PROVENANCE_FILE} has {len(fates)} seed fates for {config.seeds} seeds")
+        try:
+            metrics = pd.read_parquet(where / METRICS_FILE)
+        except Exception as e:  # pyarrow raises several types for a damaged file
+            return problems + [f"{METRICS_FILE} unreadable: {type(e).__name__}: {e}"], {}
+        problems += _metrics_problems(metrics, config)
+        extras: dict[str, Any] = {}
+        if prov.get("extras"):
+            try:
+                with np.load(where / EXTRAS_FILE, allow_pickle=False) as f:
+                    extras = {k: f[k] for k in f.files}
+            except Exception as e:
+                problems.append(f"{EXTRAS_FILE} unreadable: {type(e).__name__}: {e}")
+            if extras and sorted(extras) != sorted(prov["extras"]):
+                problems.append(f"{EXTRAS_FILE} holds {sorted(extras)}, provenance lists {prov['extras']}")
+        if problems:
+            return problems, {}
+        return [], dict(config=config, provenance=prov, metrics=metrics, extras=_unflatten(extras))
+
+    def _checked(self, key: str) -> dict[str, Any] | None:
+        """The record's parts if it is valid; else None, after moving an invalid record aside."""
+        problems, record = self._read(key)
+        if not problems:
+            return record
+        if problems != ["no record"]:
+            self._quarantine(key, problems)
+        return None
+
+    def _quarantine(self, key: str, problems: Iterable[str]) -> None:
+        problems = tuple(problems)
+        aside = self.root / ".corrupt"
+        aside.mkdir(exist_ok=True)
+        target = aside / f"{key}-{_stamp()}"
+        try:
+            os.rename(self.root / key, target)
+        except FileNotFoundError:  # another process moved it first
+            return
+        self.quarantined.append(Quarantined(key, target, problems))
+        warnings.warn(CorruptRecordWarning(
+            f"record {key} is invalid ({'; '.join(problems)}); moved to {target}, it will be rerun"), stacklevel=3)
+
+
+def _metrics_problems(metrics: pd.DataFrame, config: Config) -> list[str]:
+    """What is wrong with a metric table for ``config``: the columns and values records.py promises."""
+    if not isinstance(metrics, pd.DataFrame):
+        return [f"metrics is a {type(metrics).__name__}, not a DataFrame"]
+    missing = [c for c in ("seed", "step", "eval_return") if c not in metrics.columns]
+    if missing:
+        return [f"metrics lack columns {missing}"]
+    problems = []
+    for col in ("seed", "step"):
+        if not pd.api.types.is_integer_dtype(metrics[col]):
+            problems.append(f"metrics column {col!r} is {metrics[col].dtype}, not integer")
+    if problems:
+        return problems
+    if len(metrics) and not metrics["seed"].between(0, config.seeds - 1).all():
+        problems.append(f"metrics seeds {sorted(set(metrics['seed']))} outside 0..{config.seeds - 1}")
+    if len(metrics) and (metrics["step"] < 0).any():
+        problems.append("metrics have negative steps")
+    if metrics.duplicated(["seed", "step"]).any():
+        problems.append("metrics repeat (seed, step) rows")
+    bad = [c for c in metrics.columns if c not in ("seed", "step") and not pd.api.types.is_numeric_dtype(metrics[c])]
+    if bad:
+        problems.append(f"metrics columns {bad} are not numeric")
+    return problems

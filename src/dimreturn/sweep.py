@@ -1,0 +1,472 @@
+"""Run a named grid at a budget into the results store, skipping what is stored.
+
+:func:`sweep` resolves a grid (:mod:`dimreturn.grids`) into configs, checks the store
+(:mod:`dimreturn.store`) and hands what is missing to an executor:
+
+``local``
+    in this process, one run after another (``jobs=1``, the default); with ``jobs=2`` each run
+    in its own spawned process, two at a time (stepping a simulator uses about one core, so
+    two runs nearly double throughput on a two-core machine).
+``submitit-local``
+    through submitit's local executor: each run a separate ``python -m submitit`` process,
+    ``jobs`` at a time; the same code path as ``slurm``, minus the scheduler.
+``slurm``
+    a SLURM job array through submitit, one config per task (its seeds are vmapped into one
+    program by the training code), a GPU per task by default. Tasks are checkpointable: on
+    preemption or timeout submitit requeues them, and a requeued task finds a record stored
+    by its earlier attempt and stops.
+
+Every executor runs :func:`run_and_store` per config: a failing run is caught, its traceback
+written to the store's ``failures/``, and the others go on. Records are written atomically,
+so a killed sweep resumes where it stopped when started again. JAX's persistent compilation
+cache is on by default (:mod:`dimreturn.compile_cache`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import importlib
+import multiprocessing
+import multiprocessing.connection
+import re
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+
+from tqdm.auto import tqdm
+
+from dimreturn import provenance
+from dimreturn.compile_cache import enable_compilation_cache
+from dimreturn.config import BUDGET_NAMES, Config
+from dimreturn.grids import GRIDS, Grid, get_grid
+from dimreturn.records import RunResult
+from dimreturn.store import Quarantined, Store
+
+EXECUTORS = ("local", "submitit-local", "slurm")
+#: ``run_fn(config, progress=bool) -> RunResult``: what a sweep calls to train one config.
+RunFn = Callable[..., RunResult]
+
+
+def train_run(config: Config, progress: bool = True) -> RunResult:
+    """The default run function, :func:`dimreturn.train.run`, imported when first called."""
+    from dimreturn.train import run
+
+    return run(config, progress=progress)
+
+
+def describe(config: Config) -> str:
+    """A run's name in a summary line: method, env, horizon, what differs from the preset, key."""
+    words = [config.method, config.env, f"H={config.horizon}"]
+    if config.particles > 1:
+        words.append(f"particles={config.particles}")
+    if config.gamma != config.preset.gamma:
+        words.append(f"gamma={config.gamma}")
+    if config.target_analysis is not None:
+        words.append("+target-analysis")
+    return " ".join(words) + f" [{config.key}]"
+
+
+@dataclass
+class Outcome:
+    """What became of one config in a sweep."""
+
+    key: str
+    name: str  # describe(config)
+    status: str  # "done" | "stored" (found already stored) | "failed" | "submitted"
+    error: str | None = None  # one line; the traceback is in `log`
+    log: str | None = None
+    diverged: list[dict] = field(default_factory=list)  # SeedFate.to_dict() of the seeds that diverged
+    compile_s: float | None = None
+    run_s: float | None = None
+    job_id: str | None = None
+
+
+_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt|Exit)\b.*")
+
+
+def _headline(text: str) -> str:
+    """The line of an error text worth a summary: a traceback's last exception line, else its start."""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    raised = [line for line in lines if _EXCEPTION_LINE.match(line)]
+    return raised[-1] if raised else " ".join(lines[:2])
+
+
+def _failed(store: Store, config: Config, error: BaseException | str, context: str = "") -> Outcome:
+    """Log a failed run in the store (whole traceback) and sum it up in one line."""
+    text = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
+    log = store.record_failure(config, error if not context else f"{context}\n{text}")
+    line = context + (": " if context else "") + _headline(text)
+    return Outcome(config.key, describe(config), "failed", error=line[:500], log=str(log))
+
+
+def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = None,
+                  compilation_cache: str | Path | None | bool = None, progress: bool = False) -> Outcome:
+    """Train one config and store its record; the unit of work of every executor.
+
+    Does nothing if a valid record is stored already (a requeued task, a second sweep).
+    Exceptions of the run are caught and logged in the store: one bad config stops nothing.
+    ``compilation_cache``: a directory, None for the default one, False for none.
+    """
+    store = Store(results)
+    if store.has(config):
+        return Outcome(config.key, describe(config), "stored")
+    try:
+        if compilation_cache is not False:
+            enable_compilation_cache(None if compilation_cache in (None, True) else compilation_cache)
+        result = (run_fn or train_run)(config, progress=progress)
+        if result.config.key != config.key:
+            raise ValueError(f"the run function returned a result for config {result.config.key}, not {config.key}")
+        store.save(result, provenance.collect())
+    except Exception as error:
+        return _failed(store, config, error)
+    return Outcome(config.key, describe(config), "done", diverged=[s.to_dict() for s in result.diverged],
+                   compile_s=result.compile_s, run_s=result.run_s)
+
+
+# ----- executors: each yields one Outcome per config as runs finish ---------------------------
+Task = Callable[..., Outcome]  # task(config, progress=bool): run_and_store with the sweep's settings
+
+
+def _in_process(todo: Sequence[Config], task: Task, progress: bool) -> Iterator[Outcome]:
+    for config in todo:
+        yield task(config, progress=progress)  # the run's own progress bar, under the sweep's
+
+
+def _child(task: Task, config: Config, send) -> None:
+    send.send(task(config, progress=False))
+    send.close()
+
+
+def _in_subprocesses(todo: Sequence[Config], task: Task, jobs: int, store: Store) -> Iterator[Outcome]:
+    """``jobs`` spawned processes at a time, a fresh one per run (JAX state never leaks between
+    runs); a process that dies without an answer (killed, out of memory) fails only its run."""
+    context = multiprocessing.get_context("spawn")  # fork and JAX's threads do not mix
+    pending, running = list(todo), {}
+    while pending or running:
+        while pending and len(running) < jobs:
+            config = pending.pop(0)
+            receive, send = context.Pipe(duplex=False)
+            process = context.Process(target=_child, args=(task, config, send), daemon=True)
+            process.start()
+            send.close()
+            running[process.sentinel] = (process, receive, config)
+        for sentinel in multiprocessing.connection.wait(list(running)):
+            process, receive, config = running.pop(sentinel)
+            try:
+                outcome = receive.recv() if receive.poll() else None
+            except EOFError:
+                outcome = None
+            process.join()
+            receive.close()
+            yield outcome or _failed(store, config, f"worker process died with exit code {process.exitcode}")
+
+
+class ClusterTask:
+    """A submitit task: one config, checkpointable so that a preempted task is requeued."""
+
+    def __init__(self, task: Task):
+        self.task = task
+
+    def __call__(self, config: Config) -> Outcome:
+        return self.task(config, progress=False)
+
+    def checkpoint(self, config: Config):
+        # The run is one compiled program without intermediate state to save: resubmitting
+        # the same config is the checkpoint, and the store makes a finished one a no-op.
+        import submitit
+
+        return submitit.helpers.DelayedSubmission(self, config)
+
+
+@dataclass(frozen=True)
+class ClusterOptions:
+    """Resources per task for the submitit executors (``slurm``, and ``submitit-local``).
+
+    ``gpus_per_task``: the GPUs each config's task asks for (0 for CPU clusters).
+    ``additional``: further sbatch options, e.g. ``{"account": "rl", "qos": "normal"}``;
+    ``setup``: shell lines run before each task, e.g. ``("module load cuda",)``.
+    """
+
+    partition: str | None = None
+    gpus_per_task: int = 1
+    cpus_per_task: int = 8
+    mem_gb: float = 32.0
+    timeout_min: int = 24 * 60
+    array_parallelism: int = 64
+    poll_s: float = 30.0  # seconds between looks at the queue
+    result_grace_s: float = 15.0  # a task gone from the queue has this long to show its result file
+    additional: Mapping[str, Any] = field(default_factory=dict)
+    setup: tuple[str, ...] = ()
+
+    def parameters(self, cluster: str, name: str) -> dict[str, Any]:
+        common = dict(name=name, timeout_min=self.timeout_min, nodes=1, tasks_per_node=1,
+                      cpus_per_task=self.cpus_per_task, gpus_per_node=self.gpus_per_task, mem_gb=self.mem_gb)
+        if cluster != "slurm":
+            return common
+        slurm = dict(slurm_array_parallelism=self.array_parallelism,
+                     slurm_additional_parameters=dict(self.additional), slurm_setup=list(self.setup))
+        if self.partition:
+            slurm["slurm_partition"] = self.partition
+        return {**common, **slurm}
+
+
+def _slurm_queue() -> set[str] | None:
+    """Ids (``123``, ``123_4``) of this user's jobs that SLURM still holds; None if squeue fails.
+
+    submitit learns that a job ended from sacct, which needs SLURM's accounting database; on a
+    cluster without one a task killed before writing its result would be waited for forever.
+    """
+    try:
+        listed = subprocess.run(["squeue", "--me", "-h", "-r", "-o", "%i"], capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return set(listed.stdout.split()) if listed.returncode == 0 else None
+
+
+def _on_submitit(todo: Sequence[Config], task: Task, cluster: str, options: ClusterOptions, name: str,
+                 jobs: int, store: Store, wait: bool) -> Iterator[Outcome]:
+    """SLURM: one job array, throttled by the scheduler. Local: ``jobs`` submitit processes at a
+    time (its local executor would start every job at once)."""
+    import submitit
+
+    executor = submitit.AutoExecutor(folder=store.root / ".submitit" / "%j", cluster=cluster)
+    executor.update_parameters(**options.parameters(cluster, name))
+    work = ClusterTask(task)
+    if cluster == "slurm":
+        running, pending = list(zip(executor.map_array(work, list(todo)), todo)), []
+        if not wait:
+            yield from (Outcome(c.key, describe(c), "submitted", job_id=j.job_id) for j, c in running)
+            return
+    else:
+        running, pending = [], list(todo)
+    left_queue: dict[str, float] = {}  # job id -> when squeue first stopped listing it
+    while pending or running:
+        while pending and len(running) < jobs:
+            config = pending.pop(0)
+            job = executor.submit(work, config)
+            job._results_timeout_s = 0  # local disk: no result file yet means none is coming
+            running.append((job, config))
+        queue = _slurm_queue() if cluster == "slurm" else None
+        finished = []
+        for job, config in running:
+            if job.done():
+                finished.append((job, config))
+            elif queue is not None and job.job_id not in queue:
+                # Gone without a result file: give a shared filesystem time to show it.
+                since = left_queue.setdefault(job.job_id, time.monotonic())
+                if time.monotonic() - since > options.result_grace_s:
+                    finished.append((job, config))
+        if not finished:
+            time.sleep(options.poll_s if cluster == "slurm" else 0.2)  # polling the scheduler
+            continue
+        for job, config in finished:
+            running.remove((job, config))
+            try:
+                if not job.done():  # job.result() would wait for sacct's verdict, forever without accounting
+                    raise RuntimeError(f"job left the queue without a result; its stderr ends:\n{_tail(job.stderr())}")
+                outcome = job.result()
+            except Exception as error:  # the task never returned: killed, out of memory, cancelled
+                outcome = _failed(store, config, str(error),
+                                  context=f"job {job.job_id} did not finish (stderr: {job.paths.stderr})")
+            outcome.job_id = job.job_id
+            yield outcome
+
+
+def _tail(text: str | None, lines: int = 10) -> str:
+    return "\n".join((text or "(empty)").splitlines()[-lines:])
+
+
+# ----- the sweep -------------------------------------------------------------------------------
+@dataclass
+class Summary:
+    """What a sweep did. ``str(summary)`` is the report :func:`sweep` prints."""
+
+    grid: str
+    budget: str
+    executor: str
+    configs: list[Config]
+    skipped: list[Config]  # stored before the sweep began
+    outcomes: list[Outcome]
+    stored_diverged: list[tuple[str, dict]]  # (describe(config), seed fate) of skipped records
+    quarantined: list[Quarantined]
+    dropped: list[str]
+    wall_s: float = 0.0
+
+    def _with(self, status: str) -> list[Outcome]:
+        return [o for o in self.outcomes if o.status == status]
+
+    @property
+    def done(self) -> list[Outcome]:
+        return self._with("done")
+
+    @property
+    def failed(self) -> list[Outcome]:
+        return self._with("failed")
+
+    @property
+    def submitted(self) -> list[Outcome]:
+        return self._with("submitted")
+
+    @property
+    def diverged(self) -> list[tuple[str, dict]]:
+        """(run name, seed fate) of every diverged seed of the grid, run now or stored before."""
+        return [(o.name, fate) for o in self.outcomes for fate in o.diverged] + self.stored_diverged
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+    def __str__(self) -> str:
+        skipped = len(self.skipped) + len(self._with("stored"))
+        head = (f"sweep {self.grid} at budget {self.budget} ({self.executor}): {len(self.configs)} runs; "
+                f"{len(self.done)} done, {skipped} already stored, {len(self.failed)} failed")
+        if self.submitted:
+            head += f", {len(self.submitted)} submitted (sweep again to collect them)"
+        lines = [head + f"; {self.wall_s:.0f} s"]
+        lines += [f"  dropped at this budget: {line}" for line in self.dropped]
+        for q in self.quarantined:
+            lines.append(f"  invalid record {q.key} moved to {q.moved_to} and rerun: {'; '.join(q.problems)}")
+        for name, fate in self.diverged:
+            at = f" at step {fate['terminated_at']:,}" if fate.get("terminated_at") is not None else ""
+            lines.append(f"  diverged: {name} seed {fate['seed']}{at} ({fate.get('reason') or 'unknown'})")
+        for o in self.failed:
+            lines.append(f"  FAILED: {o.name}: {o.error} (traceback: {o.log})")
+        return "\n".join(lines)
+
+
+def sweep(grid: str | Grid, budget: str = "quick", *, executor: str = "local", results: str | Path = "results",
+          jobs: int = 1, envs: Iterable[str] | None = None, horizons: Iterable[int] | None = None,
+          methods: Iterable[str] | None = None, gammas: Iterable[float] | None = None, seeds: int | None = None,
+          run_fn: RunFn | None = None, compilation_cache: str | Path | None | bool = None,
+          cluster: ClusterOptions | None = None, wait: bool = True, progress: bool = True,
+          verbose: bool = True) -> Summary:
+    """Run every config of ``grid`` at ``budget`` that ``results`` does not hold yet.
+
+    Overrides (``envs``, ``horizons``, ``methods``, ``gammas``, ``seeds``) are validated
+    against the grid before anything runs. ``jobs``: runs at a time for ``local`` (more than
+    one: each in a subprocess) and ``submitit-local``; SLURM throttles by
+    ``cluster.array_parallelism``. ``run_fn`` replaces :func:`dimreturn.train.run` (it must
+    be picklable for the subprocess and cluster executors). ``compilation_cache``: a
+    directory, None for :func:`~dimreturn.compile_cache.default_cache_dir`, False for none.
+    ``wait=False`` returns once a SLURM array is submitted. Prints and returns the
+    :class:`Summary`.
+    """
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor {executor!r} is not allowed; allowed: {', '.join(EXECUTORS)}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs = {jobs!r} is not allowed; allowed: an integer >= 1")
+    grid = get_grid(grid)
+    plan = grid.resolve(budget, envs=envs, horizons=horizons, methods=methods, gammas=gammas, seeds=seeds)
+    started = time.monotonic()
+    store = Store(results)
+    skipped = [c for c in plan.configs if store.has(c)]
+    todo = [c for c in plan.configs if c.key not in {s.key for s in skipped}]
+    # An absolute store path: cluster tasks may start in another working directory.
+    task = functools.partial(run_and_store, results=str(store.root.resolve()), run_fn=run_fn,
+                             compilation_cache=compilation_cache)
+    if not todo:
+        outcomes = iter(())
+    elif executor == "local":
+        outcomes = _in_process(todo, task, progress) if jobs == 1 else _in_subprocesses(todo, task, jobs, store)
+    else:
+        outcomes = _on_submitit(todo, task, "slurm" if executor == "slurm" else "local",
+                                cluster or ClusterOptions(), f"dimreturn-{grid.name}-{budget}", jobs, store, wait)
+
+    finished = []
+    with tqdm(total=len(todo), desc=f"{grid.name} @ {budget}", unit="run", disable=not progress or not todo,
+              position=0) as bar:
+        for outcome in outcomes:
+            finished.append(outcome)
+            bar.set_postfix_str(f"{sum(o.status == 'failed' for o in finished)} failed", refresh=False)
+            bar.update()
+    stored_diverged = [(describe(c), fate) for c in skipped
+                       for fate in store.provenance(c)["seeds"] if fate["status"] != "ok"]
+    summary = Summary(grid.name, budget, executor, list(plan.configs), skipped, finished, stored_diverged,
+                      list(store.quarantined), list(plan.dropped), time.monotonic() - started)
+    if verbose:
+        print(summary, flush=True)
+    return summary
+
+
+# ----- command line ----------------------------------------------------------------------------
+def _import_run_fn(spec: str) -> RunFn:
+    module, _, name = spec.partition(":")
+    if not module or not name:
+        raise ValueError(f"--run-fn {spec!r}: expected MODULE:FUNCTION")
+    return getattr(importlib.import_module(module), name)
+
+
+def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+    """Mount ``sweep`` on a CLI's subparsers (``dimreturn sweep GRID --budget B ...``)."""
+    p = subparsers.add_parser(
+        "sweep", help="run a named grid of the paper into the results store",
+        description="Run every config of a named grid at a budget that the results store lacks. "
+                    "A killed sweep resumes when started again.")
+    p.add_argument("grid", choices=list(GRIDS), help="the figure's grid")
+    p.add_argument("--budget", choices=BUDGET_NAMES, default="quick", help="default: quick")
+    p.add_argument("--executor", choices=EXECUTORS, default="local", help="default: local")
+    p.add_argument("--results", default="results", help="results store directory (default: results)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="runs at a time (local: >1 runs each in a subprocess; submitit-local: processes)")
+    p.add_argument("--envs", nargs="+", help="only these envs of the grid")
+    p.add_argument("--horizons", nargs="+", type=int, help="only these horizons of the grid")
+    p.add_argument("--methods", nargs="+", help="only these methods of the grid (e.g. ce-oracle retrace)")
+    p.add_argument("--gammas", nargs="+", type=float, help="only these discount factors of the grid")
+    p.add_argument("--seeds", type=int, help="seeds per run instead of the budget's")
+    p.add_argument("--dry-run", action="store_true", help="list the runs and what is stored, run nothing")
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--jax-cache", metavar="DIR",
+                       help="persistent compilation cache (default: $DIMRETURN_JAX_CACHE or ~/.cache/dimreturn/jax)")
+    cache.add_argument("--no-jax-cache", action="store_true", help="compile everything afresh")
+    c = p.add_argument_group("cluster (slurm, submitit-local)")
+    c.add_argument("--partition")
+    c.add_argument("--gpus-per-task", type=int, default=ClusterOptions.gpus_per_task)
+    c.add_argument("--cpus-per-task", type=int, default=ClusterOptions.cpus_per_task)
+    c.add_argument("--mem-gb", type=float, default=ClusterOptions.mem_gb)
+    c.add_argument("--timeout-min", type=int, default=ClusterOptions.timeout_min)
+    c.add_argument("--array-parallelism", type=int, default=ClusterOptions.array_parallelism)
+    c.add_argument("--no-wait", action="store_true", help="return once the job array is submitted")
+    p.add_argument("--run-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other trainers
+    p.set_defaults(func=sweep_main)
+    return p
+
+
+def sweep_main(args: argparse.Namespace) -> int:
+    """Run ``dimreturn sweep``; 0 if every run is stored, 1 if some failed, 2 for bad arguments."""
+    overrides = dict(envs=args.envs, horizons=args.horizons, methods=args.methods, gammas=args.gammas,
+                     seeds=args.seeds)
+    try:
+        if args.dry_run:
+            plan = get_grid(args.grid).resolve(args.budget, **overrides)
+            store = Store(args.results)
+            for config in plan.configs:
+                print(f"{'stored ' if store.has(config) else 'missing'}  {describe(config)}")
+            print("\n".join(plan.dropped))
+            return 0
+        cluster = ClusterOptions(partition=args.partition, gpus_per_task=args.gpus_per_task,
+                                 cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
+                                 timeout_min=args.timeout_min, array_parallelism=args.array_parallelism)
+        summary = sweep(args.grid, args.budget, executor=args.executor, results=args.results, jobs=args.jobs,
+                        run_fn=_import_run_fn(args.run_fn) if args.run_fn else None,
+                        compilation_cache=False if args.no_jax_cache else args.jax_cache,
+                        cluster=cluster, wait=not args.no_wait, **overrides)
+    except ValueError as error:
+        print(f"dimreturn sweep: {error}", file=sys.stderr)
+        return 2
+    return 0 if summary.ok else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m dimreturn.sweep GRID ...``: the sweep command without the rest of the CLI."""
+    parser = argparse.ArgumentParser(prog="python -m dimreturn.sweep")
+    add_sweep_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
