@@ -117,7 +117,14 @@ class EnsembleHyper:
     batch_size: int = 256
     updates_per_step: float = 1.0  # model gradient steps per collected transition
     holdout_fraction: float = 0.1  # transitions kept out of training, for held-out metrics
+    holdout_block: int = 40  # held out in whole blocks of buffer rows (whole windows stay out)
     pretrain_steps: int = 1_000  # gradient steps on the warm-up data before training starts
+    # The authors trained one full epoch over the buffer after every env step; > 0 reproduces
+    # that (epochs per vectorised env step) instead of `updates_per_step` minibatches.
+    epochs_per_step: float = 0.0
+    normalize_targets: bool = True  # standardise [delta obs, reward] (MBPO scales inputs only)
+    eval_transitions: int = 1024  # held-out transitions of the one-step metrics
+    eval_starts: int = 128  # held-out starts of the compounding-error metric
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,240 @@
+"""SAC/DDPG benchmarks: speed against brax's own SAC trainer, the cost of expansion, and a
+learning check. Every comparison is measured side by side in one invocation and reported as
+a median ratio (this machine is noisy; absolute times mean something only on a GPU).
+
+    python benchmarks/sac.py speed      # ours vs brax SAC; CE-oracle H=5 and Retrace H=5 costs; 9 vs 1 seeds
+    python benchmarks/sac.py learning   # InvertedPendulum (paper budget), Cartpole swing-up (quick budget)
+
+brax 0.14.2's trainer needs jax < 0.10 (google/brax#671), so it runs from its own venv
+(``--peer-python``, default /work/peers/brax-sac/bin/python; see benchmarks/peers/brax_sac.py).
+Results go to ``benchmarks/results/sac_<mode>.{json,md}`` (the book shows the markdown).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+PEER = HERE / "peers" / "brax_sac.py"
+CARTPOLE = HERE.parent / "src" / "dimreturn" / "envs" / "cartpole.py"
+
+
+# ----- the peer ------------------------------------------------------------------------------
+def brax_sac(peer_python: str, env: str, transitions: int, seed: int, *, action_repeat: int, gamma: float,
+             min_replay: int, num_evals: int, eval_envs: int, batch: int = 256, num_envs: int = 1) -> dict:
+    cmd = [peer_python, str(PEER), "--transitions", str(transitions), "--action-repeat", str(action_repeat),
+           "--discounting", str(gamma), "--min-replay-size", str(min_replay), "--batch-size", str(batch),
+           "--num-envs", str(num_envs), "--num-evals", str(num_evals), "--num-eval-envs", str(eval_envs),
+           "--seed", str(seed)]
+    if env == "cartpole_swingup":
+        cmd += ["--env", "cartpole_swingup", "--env-module", f"{CARTPOLE}:CartpoleSwingup"]
+    else:
+        cmd += ["--env", env]
+    out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    lines = [line for line in out.stdout.splitlines() if line.startswith("RESULT ")]
+    if out.returncode or not lines:
+        raise RuntimeError(f"brax SAC failed ({out.returncode}):\n{out.stderr[-3000:]}")
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+# ----- ours -----------------------------------------------------------------------------------
+def ours(config) -> dict:
+    from dimreturn.train import Train
+
+    res = Train(config).run(progress=False)
+    m = res.metrics
+    final = m[m.step == m.step.max()].eval_return.to_numpy()
+    # Post-warm-up transitions per second of the whole run (warm-up and evaluations included, so
+    # this is conservative against brax's figure, which excludes both).
+    return dict(compile_s=res.compile_s, run_s=res.run_s,
+                steps_per_s=(config.total_steps - config.min_replay) / res.run_s,
+                final_returns=[float(x) for x in final], curve=m.groupby("step").eval_return.mean().to_dict())
+
+
+def per_update_costs(config, repeats: int = 5, n: int = 100) -> dict:
+    """Seconds per gradient update (one seed) of ``config``, and of its raw simulator work alone:
+    ``batch * particles * horizon`` env steps from restored snapshots, in one vmapped scan."""
+    import jax
+    import jax.numpy as jnp
+
+    from dimreturn.train import Train
+
+    tr = Train(config.replace(seeds=1))
+    rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
+
+    @jax.jit
+    def updates(rs):
+        def body(rs, k):
+            new, m = tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step)
+            return rs.replace(agent=new), m["critic_loss"]
+        return jax.lax.scan(body, rs, jax.random.split(rs.key, n))[1]
+
+    out = {"update_s": _median_time(updates, rs, repeats) / n}
+    if config.expansion == "critic" and config.model == "oracle":
+        from dimreturn import replay as rb
+
+        env, B, P, H = tr.env, config.batch_size, config.particles, config.horizon
+        batch = rb.sample(rs.replay, jax.random.PRNGKey(1), B * P)
+
+        @jax.jit
+        def raw(snapshots):
+            def body(state, _):
+                nxt = jax.vmap(env.step)(state, jnp.zeros((B * P, env.action_size)))
+                return nxt, nxt.reward
+            states = jax.vmap(env.restore)(snapshots)
+            return jax.lax.scan(body, states, None, length=H)[1]
+
+        t_sim = _median_time(raw, batch["next_snapshot"], repeats)
+        out["simulator_s"] = t_sim
+    return out
+
+
+def _median_time(f, arg, repeats: int) -> float:
+    import jax
+
+    jax.block_until_ready(f(arg))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(arg))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def machine() -> dict:
+    import jax
+
+    return dict(platform=platform.platform(), cpu=_cpu(), cores=os.cpu_count(), device=str(jax.devices()[0]),
+                load_before=os.getloadavg()[0])
+
+
+def _cpu() -> str:
+    try:
+        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor()
+
+
+# ----- the two modes ------------------------------------------------------------------------
+def speed(args) -> dict:
+    from dimreturn.config import Config
+
+    env, T = "inverted_pendulum", args.transitions
+    common = dict(budget="paper", seeds=1, total_steps=T, num_evals=5, eval_envs=1)
+    base = Config(env, agent="sac", **common)
+    ce5 = Config(env, agent="sac", expansion="critic", model="oracle", horizon=5, **common)
+    rt5 = Config(env, agent="sac", expansion="retrace", horizon=5, **common)
+    rows: dict[str, list] = {"ours": [], "brax": [], "ce5": [], "rt5": []}
+    for r in range(args.repeats):  # interleaved, so slow spells hit both sides alike
+        rows["ours"].append(ours(base))
+        rows["brax"].append(brax_sac(args.peer_python, env, T, r, action_repeat=base.action_repeat,
+                                     gamma=base.gamma, min_replay=base.min_replay, num_evals=5, eval_envs=1))
+        rows["ce5"].append(ours(ce5))
+        rows["rt5"].append(ours(rt5))
+    med = lambda key, f: statistics.median(f(x) for x in rows[key])  # noqa: E731
+    ours_sps = med("ours", lambda x: x["steps_per_s"])
+    brax_sps = med("brax", lambda x: x["transitions_per_s_median"])
+    costs0, costs5 = per_update_costs(base), per_update_costs(ce5)
+    seeds = {}
+    for s in (1, 9):
+        cfg = Config(env, agent="sac", budget="paper", seeds=s, total_steps=min(T, 3000), num_evals=3, eval_envs=1)
+        seeds[s] = ours(cfg)
+    result = dict(
+        settings=dict(env=env, transitions=T, num_envs=1, batch=256, action_repeat=base.action_repeat,
+                      updates_per_transition=1, repeats=args.repeats),
+        machine=machine(), raw=rows,
+        ours_steps_per_s=ours_sps, brax_steps_per_s=brax_sps, ratio_vs_brax=ours_sps / brax_sps,
+        ce5_over_h0=ours_sps / med("ce5", lambda x: x["steps_per_s"]),
+        rt5_over_h0=ours_sps / med("rt5", lambda x: x["steps_per_s"]),
+        update_s=dict(h0=costs0["update_s"], ce5=costs5["update_s"]),
+        ce5_raw_s=costs0["update_s"] + costs5["simulator_s"],
+        ce5_over_raw=costs5["update_s"] / (costs0["update_s"] + costs5["simulator_s"]),
+        seeds={s: dict(compile_s=v["compile_s"], run_s=v["run_s"]) for s, v in seeds.items()},
+    )
+    return result
+
+
+def learning(args) -> dict:
+    import numpy as np
+
+    from dimreturn.analysis.aggregate import iqm
+    from dimreturn.config import Config
+
+    out = {}
+    for env, budget in (("inverted_pendulum", "paper"), ("cartpole_swingup", "quick")):
+        if args.envs and env not in args.envs:
+            continue
+        base = Config(env, agent="sac", budget=budget, seeds=args.seeds)
+        ce3 = Config(env, agent="sac", expansion="critic", model="oracle", horizon=3, budget=budget, seeds=args.seeds)
+        row = {}
+        for name, cfg in (("sac", base), ("sac-ce-oracle-h3", ce3)):
+            r = ours(cfg)
+            row[name] = dict(final_iqm=float(iqm(np.array(r["final_returns"]))), run_s=r["run_s"],
+                             compile_s=r["compile_s"], finals=r["final_returns"], curve=r["curve"])
+        finals, times = [], []
+        for seed in range(base.seeds):
+            b = brax_sac(args.peer_python, env, base.total_steps, seed, action_repeat=base.action_repeat,
+                         gamma=base.gamma, min_replay=base.min_replay, num_evals=11, eval_envs=base.eval_envs)
+            finals.append(b["final_eval_return"])
+            times.append(b["total_wall_seconds"])
+        row["brax-sac"] = dict(final_iqm=float(iqm(np.array(finals))), finals=finals, run_s=sum(times))
+        out[env] = dict(budget=budget, seeds=base.seeds, transitions=base.total_steps, results=row)
+    return dict(machine=machine(), learning=out)
+
+
+def markdown(mode: str, r: dict) -> str:
+    m = r["machine"]
+    head = f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}.\n\n"
+    if mode == "speed":
+        s = r["settings"]
+        lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
+                 f"transition, medians of {s['repeats']} interleaved repeats.\n",
+                 "| quantity | value | goal |", "|---|---|---|",
+                 f"| ours SAC H=0, transitions/s | {r['ours_steps_per_s']:.0f} | |",
+                 f"| brax SAC, transitions/s (compile excluded) | {r['brax_steps_per_s']:.0f} | |",
+                 f"| ratio ours / brax | {r['ratio_vs_brax']:.2f} | >= 1.0 |",
+                 f"| CE-oracle H=5 cost over H=0 (run time) | {r['ce5_over_h0']:.2f}x | |",
+                 f"| CE-oracle H=5 update over raw cost (simulator steps + H=0 update) | {r['ce5_over_raw']:.2f}x | <= 1.3x |",
+                 f"| Retrace H=5 cost over H=0 (run time) | {r['rt5_over_h0']:.2f}x | <= 1.15x |"]
+        for s_, v in r["seeds"].items():
+            lines.append(f"| {s_} seed(s) in one program: compile / run s | {v['compile_s']:.1f} / {v['run_s']:.1f} | |")
+        return "\n".join(lines) + "\n"
+    lines = [head, "| env (budget, transitions, seeds) | ours SAC H=0 | ours SAC-CE-oracle H=3 | brax SAC |",
+             "|---|---|---|---|"]
+    for env, v in r["learning"].items():
+        res = v["results"]
+        lines.append(f"| {env} ({v['budget']}, {v['transitions']}, {v['seeds']}) | "
+                     f"{res['sac']['final_iqm']:.1f} | {res['sac-ce-oracle-h3']['final_iqm']:.1f} | "
+                     f"{res['brax-sac']['final_iqm']:.1f} |")
+    return "\n".join(lines) + "\n\nFinal IQM eval return over seeds.\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("mode", choices=("speed", "learning"))
+    p.add_argument("--peer-python", default="/work/peers/brax-sac/bin/python")
+    p.add_argument("--transitions", type=int, default=4000)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--seeds", type=int, default=None)
+    p.add_argument("--envs", nargs="*")
+    args = p.parse_args(argv)
+    result = speed(args) if args.mode == "speed" else learning(args)
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"sac_{args.mode}.json").write_text(json.dumps(result, indent=1, default=str))
+    md = markdown(args.mode, result)
+    (RESULTS / f"sac_{args.mode}.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
