@@ -24,11 +24,12 @@ $(STAMP): environment.lock pyproject.toml
 # Execute every notebook at BUDGET with papermill (the results store makes this incremental), then render.
 book: $(STAMP)
 	$(BIN)/python -m dimreturn.book --budget $(BUDGET) --results $(RESULTS)
-	@echo "The book is at $(CURDIR)/_build/html/index.html"
 
-# The whole suite: unit tests, then every notebook at the smoke budget and a checked build of the book.
+# The whole suite, two workers: unit tests, every notebook at the smoke budget (one shared results
+# store), a checked build of the book and each page in headless Chromium. loadgroup keeps each half
+# of the book on one worker (see tests/test_book.py).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n 2 --dist loadgroup tests
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests -m "not book"

@@ -1,9 +1,10 @@
 """Brax's continuous-control envs (and our cartpole swing-up) behind :class:`SimulatorEnv`.
 
 The backend of each env is chosen by measurement (``benchmarks/envs.py --backends``, numbers
-in ``book/envs.md``): agreement with MuJoCo, finite gradients of a rollout's return with
-respect to its actions (actor expansion back-propagates through the simulator), stability,
-then speed. Brax's default dynamics are kept (``matrix_inv_iterations`` untouched).
+in ``book/envs.md``): a reverse-mode gradient through the simulator first (actor expansion
+needs it), then agreement with MuJoCo, then speed. Snapshots are exact on every backend (see
+:class:`~dimreturn.envs.base.SnapshotLayout`), so they do not decide. Brax's default dynamics
+are kept (``matrix_inv_iterations`` untouched).
 """
 
 from __future__ import annotations
@@ -18,18 +19,24 @@ import jax.numpy as jnp
 
 from dimreturn.envs.base import SimulatorEnv
 
-#: The backend each env runs on, and why (numbers: book/envs.md).
+#: The backend each env runs on (numbers: book/envs.md, ``benchmarks/envs.py --backends``).
+#: mjx is MuJoCo itself but has no reverse-mode gradient (its solver is a ``while_loop``) and
+#: actor expansion back-propagates through the simulator; of the three differentiable
+#: backends, ``generalized`` (Brax's default) is the closest to MuJoCo in every env. The
+#: quoted errors are the max over 200 transitions of |one env step - MuJoCo's| in (q, qd),
+#: from MuJoCo's states, inside the env's termination region.
 BACKENDS: dict[str, str] = {
-    # generalized matches MuJoCo to 1e-6, finite gradients, fastest of the four here;
-    # positional/spring follow different dynamics (dt 0.02, maximal coordinates).
+    # generalized 9e-2 (explicit joint damping; MuJoCo's Euler is implicit), positional 0.7,
+    # spring 1.0, mjx 1e-6.
     "inverted_pendulum": "generalized",
-    # generalized matches MuJoCo (<= 2e-6 over 100 steps) inside |x| < 1; spring and
-    # positional drift by 0.5 within 25 steps; mjx agrees too but is several times slower.
+    # generalized 5e-7 per step and 1e-5 over 250 free-running steps (our XML has no damping),
+    # positional 0.7, spring 1.0, mjx 5e-7.
     "cartpole_swingup": "generalized",
-    # Brax's default for the MuJoCo-ported locomotion envs; finite gradients; positional and
-    # spring are faster but integrate different (maximal-coordinate) dynamics.
+    # generalized 0.33, positional 4.9, spring 3.4, mjx 1e-5.
     "hopper": "generalized",
+    # generalized 11, positional 28, spring 22, mjx 0.18.
     "walker2d": "generalized",
+    # generalized 8.9 (4.0 with an exact mass-matrix solve), positional 34, spring 61, mjx 2.5e-4.
     "halfcheetah": "generalized",
 }
 

@@ -1,0 +1,381 @@
+"""The book at the smoke budget: every notebook executes, the built HTML has every figure the
+chapters promise and no error output, and every page loads in a headless Chromium.
+
+The notebooks share one results store for the whole session, across pytest-xdist workers, so a
+config two pages need is trained once (the book's per-key locks make the second page wait for
+the record and read it). ``xdist_group`` keeps each half of the book on one worker, ordered so
+that the grids one half reuses are trained by the other half first; run with
+``-n 2 --dist loadgroup`` (``make test``). Without xdist everything runs in order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import html
+import json
+import os
+import re
+import shutil
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import nbformat
+import pytest
+
+from dimreturn import book
+
+BUDGET = "smoke"
+
+#: Two halves of about equal training work at smoke: (notebook, xdist group), in execution order.
+#: Half "a" trains sac_main, ddpg_main and the Q3 run; half "b" trains dqn_main, the discount
+#: grid and the particle runs, then reads what "a" trained.
+ORDER = [("diminishing_returns", "a"), ("budgets", "b"), ("preliminaries", "b"), ("gradients", "a"),
+         ("discrete", "b"), ("target_distributions", "a"), ("discount", "b"), ("model_error", "a"),
+         ("target_variance", "b"), ("appendix", "b")]
+BUILD_GROUP = "a"
+
+
+def test_order_covers_every_chapter():
+    assert sorted(n for n, _ in ORDER) == sorted(c.name for c in book.CHAPTERS)
+
+
+def test_toc_lists_every_chapter_and_only_existing_notebooks():
+    files = book.toc_files()
+    notebooks = [f.split("/", 1)[1] for f in files if f.startswith("notebooks/")]
+    assert notebooks == [c.name for c in book.CHAPTERS]
+    for c in book.CHAPTERS:
+        nb = nbformat.read(str(c.source), as_version=4)
+        tagged = [cell for cell in nb.cells if "parameters" in cell.get("metadata", {}).get("tags", [])]
+        assert len(tagged) == 1, f"{c.name}: one cell tagged 'parameters'"
+        for name in ("budget", "results", "executor", "jobs", "figures", "envs", "horizons", "seeds"):
+            assert re.search(rf"^{name} = ", tagged[0].source, re.M), f"{c.name}: parameter {name}"
+        assert not any(cell.get("outputs") for cell in nb.cells), f"{c.name}: source notebooks carry no outputs"
+
+
+# ----- the pieces, without training anything ------------------------------------------------------
+
+
+def test_page_runs_what_is_missing_and_reads_the_rest(tmp_path):
+    from sweep_fakes import FakeRun
+
+    fake = FakeRun(str(tmp_path / "marks"))
+    page = book.Page("diminishing_returns", budget=BUDGET, results=tmp_path / "results", run_fn=fake,
+                     figures=tmp_path / "figures")
+    curves = page.runs("sac_main")
+    configs = page.grid_configs["sac_main"]
+    assert set(curves["key"]) == {c.key for c in configs} and page.computed == len(configs)
+    again = book.Page("diminishing_returns", budget=BUDGET, results=tmp_path / "results", run_fn=fake)
+    again.runs("sac_main")
+    assert again.computed == 0 and len(list((tmp_path / "marks").glob("*.start"))) == len(configs)
+    text = again.header().data
+    assert "Budget: `smoke`" in text and "none trained while this page ran" in text
+    assert "sac_main at smoke: 2 seeds per run (the paper has 9)" in text  # Grid.dropped, verbatim
+
+
+def test_page_narrows_overrides_to_each_grid_and_refuses_unpromised_figures(tmp_path):
+    from sweep_fakes import quick_run
+
+    page = book.Page("discount", budget=BUDGET, results=tmp_path, run_fn=quick_run,
+                     envs=["inverted_pendulum", "hopper"], horizons=[0, 3, 7])
+    assert page.overrides_for(__import__("dimreturn.grids").grids.GRIDS["discount"]) == dict(
+        envs=["inverted_pendulum"], horizons=[0, 3], seeds=None)
+    with pytest.raises(ValueError, match="promises"):
+        page.show(None, "not_a_figure")
+    with pytest.raises(RuntimeError, match="did not show"):
+        page.finish()
+
+
+def test_a_failed_run_stops_the_page(tmp_path):
+    from sweep_fakes import FakeRun
+
+    page = book.Page("discount", budget=BUDGET, results=tmp_path, run_fn=FakeRun(str(tmp_path / "m"), fail_horizons=(3,)))
+    with pytest.raises(book.RunsFailed, match="FAILED"):
+        page.runs("discount")
+
+
+_CONCURRENT = """
+import sys
+from dimreturn import book
+from dimreturn.sweep import sweep
+from sweep_fakes import FakeRun
+results, marks = sys.argv[1], sys.argv[2]
+summary = sweep("sac_main", "smoke", results=results, progress=False, verbose=False,
+                run_fn=book.LockedRun(results, FakeRun(marks, seconds=1.0)))
+assert summary.ok, str(summary)
+"""
+
+
+def test_two_processes_needing_the_same_configs_train_each_once(tmp_path):
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-c", _CONCURRENT, str(tmp_path / "results"), str(tmp_path / "marks")]
+    procs = [subprocess.Popen(cmd, env=env) for _ in range(2)]
+    assert [p.wait(timeout=300) for p in procs] == [0, 0]
+    starts = [m.name.split(".")[0] for m in (tmp_path / "marks").glob("*.start")]
+    assert len(starts) == len(set(starts)) == 6, sorted(starts)
+
+
+def test_target_table_from_the_records_wide_columns():
+    import numpy as np
+    import pandas as pd
+
+    from dimreturn.analysis.tidy import target_horizons, target_table
+
+    rows = []
+    for seed in (0, 1):
+        for i, step in enumerate((100, 200, 300)):
+            row = dict(env="inverted_pendulum", seed=seed, step=step, eval_return=10.0 * i + seed,
+                       mc_return_mean=5.0, mc_return_var=1.0)
+            for h in (0, 1, 3):
+                row.update({f"wasserstein_h{h}": 3.0 - h + seed, f"target_mean_h{h}": float(i),
+                            f"target_var_h{h}": 0.1 * h})
+            rows.append(row)
+    curves = pd.DataFrame(rows)
+    assert target_horizons(curves) == [0, 1, 3]
+    t = target_table(curves)
+    assert len(t) == 3 * 3 and set(t["seed"]) == {0}
+    assert list(t.loc[t["horizon"] == 3, "wasserstein"]) == [0.0, 0.0, 0.0]
+    assert list(t.loc[t["horizon"] == 1, "return"]) == [0.0, 10.0, 20.0]
+    assert np.array_equal(t.loc[t["horizon"] == 1, "checkpoint"], [0, 1, 2])
+
+
+def test_narrative_names_the_best_horizon_of_each_method():
+    from dimreturn.analysis import aggregate as ag, narrative, synthetic
+
+    table = synthetic.learning_curves(envs=("inverted_pendulum",), seeds=3, num_evals=8, horizons=(0, 1, 3))
+    stats = ag.final_performance(table, reps=100)
+    text = narrative.final_performance(stats)
+    for method, d in stats[stats["horizon"] > 0].groupby("method"):
+        best = int(d.loc[d["estimate"].idxmax(), "horizon"])
+        label = __import__("dimreturn.analysis.figures").analysis.figures.method_label(method, agent=False)
+        assert f"**{label}**: best at H={best}," in text
+
+
+def test_stage_leaves_out_missing_prose_pages_but_never_a_notebook(tmp_path):
+    executed_dir = tmp_path / "executed"
+    executed_dir.mkdir()
+    for c in book.CHAPTERS:
+        shutil.copy2(c.source, executed_dir / f"{c.name}.ipynb")
+    source, left_out = book.stage(BUDGET, executed_dir, tmp_path / "source")
+    expected = [f for f in book.toc_files() if not f.startswith("notebooks/")
+                and not (book.root() / f"{f}.md").is_file()]
+    assert left_out == expected
+    assert set(book.toc_files(source / "_toc.yml")) == set(book.toc_files()) - set(left_out)
+    assert "[smoke]" in (source / "_config.yml").read_text()
+    (executed_dir / "discount.ipynb").unlink()
+    with pytest.raises(FileNotFoundError, match="discount"):
+        book.stage(BUDGET, executed_dir, tmp_path / "again")
+
+
+# ----- the shared session state -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def shared(tmp_path_factory, worker_id) -> Path:
+    """One directory for the whole session, whatever the xdist worker."""
+    base = tmp_path_factory.getbasetemp()
+    if worker_id != "master":
+        base = base.parent
+    where = base / f"book-{BUDGET}"
+    where.mkdir(exist_ok=True)
+    return where
+
+
+@contextlib.contextmanager
+def _lock(path: Path):
+    with open(path, "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def executed(shared: Path, name: str) -> Path:
+    """The executed copy of a notebook, executing it first if no one has (under a lock, so the
+    notebook runs once per session whichever test asks first)."""
+    chapter = book.CHAPTER_BY_NAME[name]
+    out = shared / "source" / "notebooks"
+    path, error = out / f"{name}.ipynb", shared / f"{name}.error"
+    with _lock(shared / f".{name}.lock"):
+        if path.exists():
+            return path
+        if error.exists():
+            pytest.fail(f"notebook {name} failed earlier in this session:\n{error.read_text()}")
+        try:
+            book.execute(chapter, BUDGET, shared / "results", out, figures=shared / "figures",
+                         failed_dir=shared / "failed")
+        except Exception as exc:
+            error.write_text(f"{type(exc).__name__}: {exc}")
+            raise
+    return path
+
+
+@pytest.mark.book
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xdist_group(g)) for n, g in ORDER])
+def test_notebook_executes_at_smoke(shared, name):
+    chapter = book.CHAPTER_BY_NAME[name]
+    path = executed(shared, name)
+    assert book.output_problems(path) == []
+    nb = nbformat.read(str(path), as_version=4)
+    pngs = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+    assert len(pngs) >= len(chapter.figures)
+    for figure in chapter.figures:
+        for ext in ("png", "pdf"):
+            file = shared / "figures" / f"{figure}.{ext}"
+            assert file.is_file() and file.stat().st_size > 0, f"{name}: {file} missing or empty"
+    text = "\n".join(str(o.get("data", {}).get("text/markdown", "")) for c in nb.cells for o in c.get("outputs", []))
+    assert f"**Budget: `{BUDGET}`**" in text, f"{name}: the page states its budget"
+    assert "**Code:**" in text and "**Machine:**" in text, f"{name}: the page states its provenance"
+
+
+# ----- the built book --------------------------------------------------------------------------
+
+
+class _Page(HTMLParser):
+    """The images and the output containers of a rendered page."""
+
+    def __init__(self):
+        super().__init__()
+        self.images: list[str] = []
+        self.bad_outputs: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag == "img" and attrs.get("src"):
+            self.images.append(attrs["src"])
+        classes = set((attrs.get("class") or "").split())
+        if {"output"} <= classes and classes & {"error", "traceback", "stderr"}:
+            self.bad_outputs.append(" ".join(sorted(classes)))
+
+
+@pytest.fixture(scope="session")
+def built(shared) -> Path:
+    """The book built from every notebook's executed copy (executing any that no test has yet)."""
+    with _lock(shared / ".build.lock"):
+        index = shared / "source" / "_build" / "html" / "index.html"
+        if not index.exists():
+            for chapter in book.CHAPTERS:
+                executed(shared, chapter.name)
+            source, _ = book.stage(BUDGET, shared / "source" / "notebooks", shared / "source")
+            book.build(source)
+        return index.parent
+
+
+def _pages(html_dir: Path) -> dict[str, Path]:
+    """TOC file -> its HTML page, for the pages the staged TOC kept."""
+    kept = book.toc_files(html_dir.parent.parent / "_toc.yml")
+    return {f: html_dir / f"{f}.html" for f in kept}
+
+
+@pytest.mark.book
+@pytest.mark.xdist_group(BUILD_GROUP)
+def test_book_has_every_promised_figure_and_no_error_output(built):
+    pages = _pages(built)
+    assert (built / "index.html").is_file()
+    for chapter in book.CHAPTERS:
+        assert f"notebooks/{chapter.name}" in pages, f"the built TOC lost notebooks/{chapter.name}"
+    for file, page in pages.items():
+        assert page.is_file(), f"{file}: no page {page}"
+        text = page.read_text()
+        parser = _Page()
+        parser.feed(text)
+        assert "Traceback (most recent call last)" not in html.unescape(text), f"{file}: a traceback"
+        assert parser.bad_outputs == [], f"{file}: error or stderr outputs {parser.bad_outputs}"
+        local = [src for src in parser.images if not re.match(r"^(https?:|data:)", src)]
+        for src in local:
+            target = (page.parent / src.split("#")[0]).resolve()
+            assert target.is_file() and target.stat().st_size > 0, f"{file}: image {src} missing or empty"
+        if file.startswith("notebooks/"):
+            chapter = book.CHAPTER_BY_NAME[file.split("/", 1)[1]]
+            assert len(local) >= len(chapter.figures), \
+                f"{file}: {len(local)} images for {len(chapter.figures)} promised figures"
+            assert "Budget:" in text and BUDGET in text
+
+
+# ----- a real browser ----------------------------------------------------------------------------
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run",
+                  "--allow-file-access-from-files"]
+
+#: Loads each page in an iframe; once everything has loaded, reports per page its title, its
+#: images and whether each decoded, and the text that would signal an error.
+_CHECKER = """<!doctype html><html><head><meta charset="utf-8"></head><body><pre id="report">pending</pre>
+FRAMES
+<script>
+window.addEventListener('load', () => {
+  const report = [...document.querySelectorAll('iframe')].map(f => {
+    const r = {page: f.getAttribute('src')};
+    try {
+      const d = f.contentDocument, images = [...d.querySelectorAll('img')];
+      r.title = d.title;
+      r.images = images.length;
+      r.broken = images.filter(i => !(i.complete && i.naturalWidth > 0)).map(i => i.getAttribute('src'));
+      r.text = d.body ? d.body.innerText.length : 0;
+      r.traceback = d.body ? d.body.innerText.includes('Traceback (most recent call last)') : false;
+      r.error_outputs = d.querySelectorAll('.output.error, .output.traceback, .output.stderr').length;
+    } catch (e) { r.error = String(e); }
+    return r;
+  });
+  document.getElementById('report').textContent = JSON.stringify(report);
+});
+</script></body></html>"""
+
+
+def chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def browse(html_dir: Path, pages: list[str], profile: Path) -> list[dict]:
+    """Open ``pages`` (paths relative to ``html_dir``) in headless Chromium; their reports."""
+    frames = "\n".join(f'<iframe src="{html.escape(p)}" width="1280" height="900"></iframe>' for p in pages)
+    checker = html_dir / "_browser_check.html"
+    checker.write_text(_CHECKER.replace("FRAMES", frames))
+    done = subprocess.run([chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--dump-dom",
+                           checker.as_uri()], capture_output=True, text=True, timeout=300)
+    found = re.search(r'<pre id="report">(.*?)</pre>', done.stdout, re.S)
+    assert found, f"chromium printed no report (exit {done.returncode}):\n{done.stderr[-3000:]}"
+    report = html.unescape(found.group(1))
+    assert report != "pending", "chromium dumped the page before it finished loading"
+    return json.loads(report)
+
+
+def _need_chromium():
+    if chromium() is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI needs chromium for the browser check (.ci/run installs it)")
+        pytest.skip("chromium is not installed (apt-get install -y chromium)")
+
+
+@pytest.mark.book
+def test_browser_check_detects_a_broken_image(tmp_path):
+    _need_chromium()
+    from PIL import Image
+
+    Image.new("RGB", (4, 4), "white").save(tmp_path / "good.png")
+    (tmp_path / "page.html").write_text('<html><head><title>t</title></head><body>'
+                                        '<img src="good.png"><img src="missing.png"></body></html>')
+    [r] = browse(tmp_path, ["page.html"], tmp_path / "profile")
+    assert r["images"] == 2 and r["broken"] == ["missing.png"], r
+
+
+@pytest.mark.book
+@pytest.mark.xdist_group(BUILD_GROUP)
+def test_every_page_loads_in_chromium_with_its_figures(built, tmp_path):
+    _need_chromium()
+    pages = {f: p.relative_to(built).as_posix() for f, p in _pages(built).items()}
+    report = {r["page"]: r for r in browse(built, list(pages.values()), tmp_path / "profile")}
+    for file, page in pages.items():
+        r = report[page]
+        assert "error" not in r, f"{file}: {r['error']}"
+        assert r["title"] and r["text"] > 200, f"{file}: an empty page ({r})"
+        assert r["broken"] == [], f"{file}: images that did not load: {r['broken']}"
+        assert not r["traceback"] and r["error_outputs"] == 0, f"{file}: error output ({r})"
+        if file.startswith("notebooks/"):
+            chapter = book.CHAPTER_BY_NAME[file.split("/", 1)[1]]
+            assert r["images"] >= len(chapter.figures), f"{file}: {r['images']} images, {len(chapter.figures)} promised"
+
