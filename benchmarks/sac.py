@@ -7,7 +7,9 @@ a median ratio (this machine is noisy; absolute times mean something only on a G
 
 brax 0.14.2's trainer needs jax < 0.10 (google/brax#671), so it runs from its own venv
 (``--peer-python``, default /work/peers/brax-sac/bin/python; see benchmarks/peers/brax_sac.py).
-Results go to ``benchmarks/results/sac_<mode>.{json,md}`` (the book shows the markdown).
+Results go to ``book/measured/sac_<mode>.{json,md}`` (the book's Benchmarks page includes the
+markdown). In ``speed`` each of our programs is compiled once and then run once per repeat from
+new keys, so repeats time running, not compiling (the compile times are reported apart).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-RESULTS = HERE / "results"
+RESULTS = HERE.parent / "book" / "measured"
 PEER = HERE / "peers" / "brax_sac.py"
 CARTPOLE = HERE.parent / "src" / "dimreturn" / "envs" / "cartpole.py"
 
@@ -47,6 +49,36 @@ def brax_sac(peer_python: str, env: str, transitions: int, seed: int, *, action_
 
 
 # ----- ours -----------------------------------------------------------------------------------
+class Compiled:
+    """One config's program, compiled once; each call runs the whole schedule from new keys."""
+
+    def __init__(self, config):
+        import jax
+        import jax.numpy as jnp
+
+        from dimreturn.train import Train
+
+        self.config, self.train, self.calls = config, Train(config), 0
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(config.seeds))
+        t0 = time.perf_counter()
+        self.start, self.advance = self.train.compile(keys)
+        self.compile_s = time.perf_counter() - t0
+
+    def __call__(self) -> dict:
+        import jax
+        import jax.numpy as jnp
+
+        c, self.calls = self.config, self.calls + 1
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(c.seeds) + 1000 * self.calls)
+        t0 = time.perf_counter()
+        rs = self.start(keys)
+        for _ in range(self.train.schedule.num_intervals):
+            rs, metrics = self.advance(rs)
+        jax.block_until_ready(rs)
+        run_s = time.perf_counter() - t0
+        return dict(compile_s=self.compile_s, run_s=run_s, steps_per_s=(c.total_steps - c.min_replay) / run_s)
+
+
 def ours(config) -> dict:
     from dimreturn.train import Train
 
@@ -133,13 +165,17 @@ def speed(args) -> dict:
     base = Config(env, agent="sac", **common)
     ce5 = Config(env, agent="sac", expansion="critic", model="oracle", horizon=5, **common)
     rt5 = Config(env, agent="sac", expansion="retrace", horizon=5, **common)
+    programs = {"ours": Compiled(base), "ce5": Compiled(ce5), "rt5": Compiled(rt5)}
     rows: dict[str, list] = {"ours": [], "brax": [], "ce5": [], "rt5": []}
     for r in range(args.repeats):  # interleaved, so slow spells hit both sides alike
-        rows["ours"].append(ours(base))
+        print(f"repeat {r}", flush=True)
+        rows["ours"].append(programs["ours"]())
         rows["brax"].append(brax_sac(args.peer_python, env, T, r, action_repeat=base.action_repeat,
                                      gamma=base.gamma, min_replay=base.min_replay, num_evals=5, eval_envs=1))
-        rows["ce5"].append(ours(ce5))
-        rows["rt5"].append(ours(rt5))
+        rows["ce5"].append(programs["ce5"]())
+        rows["rt5"].append(programs["rt5"]())
+        print({k: round(v[-1].get("steps_per_s", v[-1].get("transitions_per_s_median", 0)), 1) for k, v in rows.items()},
+              flush=True)
     med = lambda key, f: statistics.median(f(x) for x in rows[key])  # noqa: E731
     ours_sps = med("ours", lambda x: x["steps_per_s"])
     brax_sps = med("brax", lambda x: x["transitions_per_s_median"])

@@ -11,7 +11,7 @@
 2. the book is staged in ``_build/book/<budget>/`` -- ``_config.yml`` and ``_toc.yml`` of the
    repository root, the prose pages of ``book/`` and the executed notebooks in ``notebooks/`` --
    and built by ``jupyter-book build`` with execution off and warnings as errors, into
-   ``_build/book/<budget>/_build/html``.
+   ``_build/book/<budget>/_build/html``, and copied to ``_build/html`` (the last budget built).
 
 Figures are written as PNG and PDF to ``_build/figures/<budget>/`` as well.
 
@@ -765,8 +765,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as error:
         print(f"{type(error).__name__}: {error}", file=sys.stderr)
         return 1
+    html = root() / "_build" / "html"  # the README's place for the book, whatever the budget
+    if html.exists():
+        shutil.rmtree(html)
+    shutil.copytree(index.parent, html)
     print(f"rendered in {time.time() - t0:.0f} s; whole book {time.time() - started:.0f} s")
-    print(f"The book is at {index}")
+    print(f"The book ({budget}) is at {html / 'index.html'}")
     return 0
 
 
