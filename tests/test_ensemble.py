@@ -95,13 +95,7 @@ def test_holdout_rows_partition_the_buffer():
 
 def run_compiled(tr, executables, keys):
     """Run the compiled ``(start, advance)`` of ``tr`` from ``keys``: final state and record."""
-    start, advance = executables
-    rs, history = start(keys), []
-    for _ in range(tr.schedule.num_intervals):
-        rs, metrics = advance(rs)
-        history.append(jax.tree_util.tree_map(np.asarray, metrics))
-    stacked = {k: np.stack([h[k] for h in history]) for k in history[0]}
-    return rs, tr.collect(rs, stacked, 0.0, 0.0)
+    return tr.execute(executables, keys)
 
 
 def seed_keys(n):

@@ -262,7 +262,7 @@ class Train:
         """One log interval of all seeds; metrics ``{name: [seeds]}``."""
         return jax.vmap(self.interval, axis_name=SEED_AXIS)(rs)
 
-    def compile(self, keys: jax.Array):
+    def compile(self, keys: jax.Array, compiler_options: dict | None = None):
         """The run's two executables, ``start`` and ``advance``, compiled once each.
 
         The run is a Python loop over log intervals of the compiled ``advance`` (a ``lax.scan``
@@ -270,18 +270,30 @@ class Train:
         the progress bar updates, and the executables hold no host callback, so JAX's
         persistent compilation cache can keep them for the next run of the same config.
         """
-        start = jax.jit(self.start).lower(keys).compile()
+        start = jax.jit(self.start).lower(keys).compile(compiler_options)
         shapes = jax.eval_shape(self.start, keys)
-        advance = jax.jit(self.advance, donate_argnums=0).lower(shapes).compile()
+        advance = jax.jit(self.advance, donate_argnums=0).lower(shapes).compile(compiler_options)
         return start, advance
 
     def run(self, seed_offset: int = 0, progress: bool = True) -> RunResult:
         """Compile, run and collect a :class:`RunResult` (compile and run time measured apart)."""
-        cfg = self.config
-        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed_offset, seed_offset + cfg.seeds))
+        keys = self.keys(seed_offset)
         t0 = time.perf_counter()
-        start, advance = self.compile(keys)
+        executables = self.compile(keys)
         compile_s = time.perf_counter() - t0
+        return self.execute(executables, keys, seed_offset, compile_s, progress)[1]
+
+    def keys(self, seed_offset: int = 0) -> jax.Array:
+        """One PRNG key per seed: seeds ``seed_offset .. seed_offset + seeds - 1``."""
+        return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed_offset, seed_offset + self.config.seeds))
+
+    def execute(self, executables, keys: jax.Array, seed_offset: int = 0, compile_s: float = 0.0,
+                progress: bool = False) -> tuple[RunnerState, RunResult]:
+        """Run the compiled ``(start, advance)`` of :meth:`compile` from ``keys``: the loop over
+        log intervals (progress bar, early stop once every seed diverged), timed; the final
+        state and the record."""
+        start, advance = executables
+        cfg = self.config
         bar = None
         if progress:
             from tqdm.auto import tqdm
@@ -304,7 +316,7 @@ class Train:
         if bar is not None:
             bar.close()
         stacked = {k: np.stack([m[k] for m in history]) for k in history[0]}
-        return self.collect(rs, stacked, compile_s, run_s, seed_offset)
+        return rs, self.collect(rs, stacked, compile_s, run_s, seed_offset)
 
     def collect(self, final: RunnerState, metrics: dict, compile_s: float, run_s: float,
                 seed_offset: int = 0) -> RunResult:
