@@ -16,6 +16,7 @@ Examples::
     python benchmarks/ensemble.py schedule --steps 2000 --seeds 1
     python benchmarks/ensemble.py compare --envs inverted_pendulum --seeds 3 --eval-envs 16
     python benchmarks/ensemble.py all          # both, at the defaults below (hours on a CPU)
+    python benchmarks/ensemble.py report --out SUMMARY.json   # compare's table for the book
 """
 
 from __future__ import annotations
@@ -103,7 +104,8 @@ def compare(args) -> dict:
         for model in ("oracle", "ensemble"):
             cfg = Config(env, agent="sac", expansion="critic", horizon=3, model=model, budget=budget,
                          seeds=args.seeds, eval_envs=args.eval_envs)
-            outcome = run_and_store(cfg, args.results, progress=False)
+            load_before = os.getloadavg()[0]
+            outcome = run_and_store(cfg, args.results, progress=True)
             if outcome.status not in ("done", "stored"):
                 raise RuntimeError(f"{env} {model}: {outcome.error} (log {outcome.log})")
             record = Store(args.results).load(cfg)
@@ -111,12 +113,38 @@ def compare(args) -> dict:
             final = table.sort_values("step").groupby("seed").eval_return.last().to_numpy()
             timing = _timings(record)
             row[model] = dict(key=cfg.key, seeds=int(cfg.seeds), final_returns=final.tolist(),
-                              final_iqm=float(iqm(final)), **timing)
+                              final_iqm=float(iqm(final)), load_before=load_before,
+                              load_after=os.getloadavg()[0], **timing)
             print(f"[compare] {env} {model}: final IQM return {row[model]['final_iqm']:.1f} "
                   f"over {cfg.seeds} seeds, run {timing['run_s']:.0f} s")
         row["run_time_ratio"] = row["ensemble"]["run_s"] / row["oracle"]["run_s"]
         out[env] = row
     return out
+
+
+def report(summary: dict, note: str = "") -> str:
+    """The compare part of a summary as the markdown table the book includes."""
+    lines = [f"<!-- python benchmarks/ensemble.py report (from compare: SAC-CE H=3, oracle vs ensemble); "
+             f"jax {jax.__version__}, {summary.get('device', '?')}, {summary.get('cpus', '?')} cores, "
+             f"{time.strftime('%Y-%m-%d', time.gmtime())} -->",
+             "| env (budget) | seeds | final IQM, oracle | final IQM, ensemble | run s, oracle | run s, ensemble "
+             "| ensemble / oracle run time | compile s, oracle / ensemble |",
+             "|---|---|---|---|---|---|---|---|"]
+    for env, row in summary["compare"].items():
+        o, e = row["oracle"], row["ensemble"]
+        lines.append(f"| {env} ({row['budget']}) | {o['seeds']} | {o['final_iqm']:.1f} | {e['final_iqm']:.1f} "
+                     f"| {o['run_s']:.0f} | {e['run_s']:.0f} | {row['run_time_ratio']:.2f}x "
+                     f"| {o['compile_s']:.0f} / {e['compile_s']:.0f} |")
+    lines.append("")
+    for env, row in summary["compare"].items():
+        for model in ("oracle", "ensemble"):
+            finals = ", ".join(f"{x:.0f}" for x in row[model]["final_returns"])
+            load = (f"; load average {row[model]['load_before']:.1f} before, {row[model]['load_after']:.1f} after"
+                    if "load_before" in row[model] else "")
+            lines.append(f"- {env}, {model}: final eval return per seed {finals}{load}.")
+    if note:
+        lines += ["", note]
+    return "\n".join(lines) + "\n"
 
 
 def _timings(record) -> dict:
@@ -125,7 +153,8 @@ def _timings(record) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("part", choices=("schedule", "compare", "all"))
+    p.add_argument("part", choices=("schedule", "compare", "all", "report"),
+                   help="report: write --md from the compare part of --out")
     p.add_argument("--env", default="inverted_pendulum", help="schedule part: the env")
     p.add_argument("--steps", type=int, default=3000, help="schedule part: collected transitions (warm-up included)")
     p.add_argument("--evals", type=int, default=10, help="schedule part: evaluations along the run")
@@ -135,7 +164,13 @@ def main(argv=None) -> int:
     p.add_argument("--eval-envs", type=int, default=None, help="default: the budget's")
     p.add_argument("--results", default="results", help="compare part: results store")
     p.add_argument("--out", default="results/benchmarks/ensemble.json", help="summary JSON")
+    p.add_argument("--md", default="book/measured/ensemble_compare.md", help="report part: markdown table")
+    p.add_argument("--note", default="", help="report part: a line on the machine's load during the runs")
     args = p.parse_args(argv)
+    if args.part == "report":
+        Path(args.md).write_text(report(json.loads(Path(args.out).read_text()), args.note))
+        print(f"report: {args.md}")
+        return 0
     summary = {"device": jax.devices()[0].device_kind, "cpus": os.cpu_count()}
     if args.part in ("schedule", "all"):
         s_args = argparse.Namespace(**{**vars(args), "seeds": args.seeds or 1, "eval_envs": args.eval_envs or 16})
