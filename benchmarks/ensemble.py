@@ -125,8 +125,8 @@ def compare(args) -> dict:
 def report(summary: dict, note: str = "") -> str:
     """The compare part of a summary as the markdown table the book includes."""
     lines = [f"<!-- python benchmarks/ensemble.py report (from compare: SAC-CE H=3, oracle vs ensemble); "
-             f"jax {jax.__version__}, {summary.get('device', '?')}, {summary.get('cpus', '?')} cores, "
-             f"{time.strftime('%Y-%m-%d', time.gmtime())} -->",
+             f"jax {jax.__version__}, {summary.get('device', '?')}, {summary.get('cpus', '?')} cores; "
+             f"table written {time.strftime('%Y-%m-%d', time.gmtime())} (the runs' dates: the note below) -->",
              "| env (budget) | seeds | final IQM, oracle | final IQM, ensemble | run s, oracle | run s, ensemble "
              "| ensemble / oracle run time | compile s, oracle / ensemble |",
              "|---|---|---|---|---|---|---|---|"]
@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     p.add_argument("--results", default="results", help="compare part: results store")
     p.add_argument("--out", default="results/benchmarks/ensemble.json", help="summary JSON")
     p.add_argument("--md", default="book/measured/ensemble_compare.md", help="report part: markdown table")
-    p.add_argument("--note", default="", help="report part: a line on the machine's load during the runs")
+    p.add_argument("--note", default="", help="report part: a closing line (the command, when it ran)")
     args = p.parse_args(argv)
     if args.part == "report":
         Path(args.md).write_text(report(json.loads(Path(args.out).read_text()), args.note))

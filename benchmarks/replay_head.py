@@ -36,7 +36,7 @@ import jax.numpy as jnp
 
 from dimreturn import replay as rb
 from dimreturn.config import Config
-from dimreturn.train import SEED_AXIS, Train
+from dimreturn.train import SEED_AXIS, Train, schedule
 
 
 def slice_add(replay: rb.Replay, row) -> rb.Replay:
@@ -107,7 +107,7 @@ def main(argv=None) -> None:
                 progs[name] = [adv, rs, copies, []]
         finally:
             rb.add = original
-        n = Train(cfg).schedule.steps_per_interval * seeds
+        n = schedule(cfg).steps_per_interval * seeds
         for _ in range(5):  # the first round warms up and is not timed
             for prog in progs.values():
                 t0 = time.perf_counter()
