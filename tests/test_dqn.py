@@ -284,7 +284,7 @@ def test_epsilon_schedule_and_behaviour_probabilities():
     eps = [float(ag.epsilon(jnp.int32(s))) for s in (0, start, start + steps // 2, start + steps, 10**7)]
     assert eps == pytest.approx([1.0, 1.0, 0.55, 0.1, 0.1])
     # The stored log-prob is that of the chosen action under epsilon-greedy.
-    obs = rs.replay.data["obs"][:8, 0]
+    obs = rb.fields(rs.replay)["obs"][:8, 0]
     keys = jax.random.split(jax.random.PRNGKey(0), 8)
     step = jnp.int32(start + steps)
     a, extras = jax.vmap(lambda o, k: ag.act(rs.agent, rs.norm, o, k, step))(obs, keys)

@@ -19,7 +19,7 @@ def filled(capacity, num_envs, writes):
 def test_add_wraps_and_keeps_newest():
     buf = filled(capacity=4, num_envs=2, writes=6)
     assert int(buf.size) == 4 and int(buf.head) == 2
-    np.testing.assert_array_equal(np.sort(np.asarray(buf.data["t"][:, 0])), [2, 3, 4, 5])
+    np.testing.assert_array_equal(np.sort(np.asarray(rb.fields(buf)["t"][:, 0])), [2, 3, 4, 5])
 
 
 @settings(max_examples=40, deadline=None)
@@ -46,3 +46,45 @@ def test_sampling_covers_all_starts_uniformly():
     assert counts[6:].sum() == 0  # a 3-window cannot start at the two newest rows
     freq = counts[:6] / counts.sum()
     np.testing.assert_allclose(freq, 1 / 6, atol=0.02)
+
+
+def test_packed_rows_round_trip_every_field_exactly():
+    """Rows are stored bit-cast into one uint32 array: every dtype comes back bit for bit."""
+    rng = np.random.default_rng(0)
+    n = 3
+
+    def row(t):
+        return {"obs": jnp.asarray(rng.normal(size=(n, 2, 3)), jnp.float32).at[0, 0, 0].set(jnp.nan),
+                "action": jnp.asarray(rng.integers(-5, 5, size=n), jnp.int32),
+                "key": jnp.asarray(rng.integers(0, 2**32, size=(n, 2), dtype=np.uint64), jnp.uint32),
+                "snapshot": ({"t": jnp.full(n, -t, jnp.int32)}, jnp.asarray(rng.random(n) < 0.5))}
+
+    rows = [row(t) for t in range(5)]
+    buf = rb.init(rows[0], capacity=4)
+    for r in rows:
+        buf = rb.add(buf, r)
+    stored = rb.fields(buf)
+    expected = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *rows[4:], *rows[1:4])  # row 4 overwrote slot 0
+    for got, want in zip(jax.tree_util.tree_leaves(stored), jax.tree_util.tree_leaves(expected)):
+        assert got.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(np.asarray(got).view(np.uint8), np.asarray(want).view(np.uint8))
+    one = rb.take(buf, jnp.int32(2), jnp.int32(1))
+    assert int(one["action"]) == int(rows[2]["action"][1]) and bool(one["snapshot"][1]) == bool(rows[2]["snapshot"][1][1])
+
+
+def test_unsupported_field_dtype_is_refused():
+    import pytest
+
+    with pytest.raises(TypeError, match="float16"):
+        rb.init({"obs": jnp.zeros((1, 2), jnp.float16)}, 4)
+
+
+def test_eight_byte_fields_round_trip_under_x64():
+    with jax.enable_x64(True):
+        row = {"obs": jnp.asarray([[1.0 + 2.0**-40, -3.5]], jnp.float64), "t": jnp.asarray([2**40], jnp.int64),
+               "flag": jnp.asarray([True])}
+        buf = rb.add(rb.init(row, 2), row)
+        got = rb.take(buf, 0)
+        for k in row:
+            assert got[k].dtype == row[k].dtype
+            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(row[k]))

@@ -254,7 +254,7 @@ class Ensemble:
         """``pretrain_steps`` updates on the warm-up data (after the target statistics of all of it)."""
         rows = jnp.arange(replay.capacity)
         filled = (rows < replay.size) & ~self.holdout.held_out(rows)
-        y = self._targets(replay.data)  # [cap, n, D]
+        y = self._targets(rb.fields(replay))  # [cap, n, D]
         w = jnp.broadcast_to(filled[:, None], y.shape[:2]).reshape(-1).astype(jnp.float32)
         params = params.replace(input_norm=norm, targets=params.targets.update(y.reshape(-1, self.out_size), w))
         params, opt, _ = self._fit(params, opt, replay, key, self.hp.pretrain_steps)
@@ -270,7 +270,7 @@ class Ensemble:
         """
         del step
         newest = (replay.head - 1) % replay.capacity
-        row = jax.tree_util.tree_map(lambda x: x[newest], replay.data)
+        row = rb.take(replay, newest)
         w = jnp.full((self.num_envs,), jnp.where(self.holdout.held_out(newest), 0.0, 1.0))
         params = params.replace(input_norm=norm, targets=params.targets.update(self._targets(row), w))
         if self.epochs_per_step > 0:
@@ -290,7 +290,7 @@ class Ensemble:
         n_train, _ = self.holdout.counts(replay.size)
         rows = self.holdout.train_row(jax.random.randint(k_row, shape, 0, jnp.maximum(n_train, 1)))
         envs = jax.random.randint(k_env, shape, 0, replay.num_envs)
-        return jax.tree_util.tree_map(lambda x: x[rows, envs], replay.data)
+        return rb.take(replay, rows, envs)
 
     def loss(self, weights: Any, params: EnsembleParams, batch: Any) -> jax.Array:
         """:func:`training_objective` on member-wise minibatches (leaves ``[M, B, ...]``)."""
@@ -326,7 +326,7 @@ class Ensemble:
         _, n_held = self.holdout.counts(replay.size)
         rows = self.holdout.held_row(jax.random.randint(k_row, (batch,), 0, jnp.maximum(n_held, 1)))
         envs = jax.random.randint(k_env, (batch,), 0, replay.num_envs)
-        return jax.tree_util.tree_map(lambda x: x[rows, envs], replay.data), n_held > 0
+        return rb.take(replay, rows, envs), n_held > 0
 
     def held_out_starts(self, replay: rb.Replay, key: jax.Array, count: int, length: int) -> tuple[Any, jax.Array]:
         """Windows ``[count, length]`` from held-out block starts and a validity mask ``[count]``.
@@ -347,7 +347,7 @@ class Ensemble:
         valid = (start < replay.size) & (chrono + length <= replay.size)
         rows = (start[:, None] + jnp.arange(length)[None, :]) % replay.capacity
         envs = jax.random.randint(k_env, (count,), 0, replay.num_envs)
-        return jax.tree_util.tree_map(lambda x: x[rows, envs[:, None]], replay.data), valid
+        return rb.take(replay, rows, envs[:, None]), valid
 
     def evaluate(self, params: EnsembleParams, norm: Normalizer, replay: rb.Replay, key: jax.Array) -> dict:
         """Model quality at the end of a log interval, on data the model never trained on.
