@@ -16,10 +16,13 @@ optimised HLO:
 ``shared, slice``   head and size out of the seed vmap, write by ``dynamic_update_index_in_dim``;
 ``shared, scatter`` head and size out of the seed vmap, write by ``.at[head].set``.
 
-Result (book/benchmarks.md): with 2 or more seeds the shared head is slower, because XLA fuses
-the slice write into the next update's batch gather and then copies the observation column
-twice per env step to keep old and new buffer alive; the per-seed scatter has no such copy.
-With 1 seed XLA turns the scatter into the same slice write, so all three copy.
+Result (book/benchmarks.md), measured at commit 42f7b4e, when the replay kept one array per
+field: with 2 or more seeds the shared head was slower, because XLA fused the slice write into
+the next update's batch gather and then copied the observation column twice per env step to
+keep old and new buffer alive; the per-seed scatter had no such copy. With 1 seed XLA turned the
+scatter into the same slice write, so all three copied. Since then the replay packs each row
+into one array (``dimreturn.replay``), which removed the copies for every seed count; run again,
+this script compares the two heads on the packed replay.
 """
 
 from __future__ import annotations

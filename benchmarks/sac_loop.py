@@ -3,6 +3,8 @@ discussion in book/benchmarks.md.
 
     JAX_PLATFORMS=cpu .venv/bin/python benchmarks/sac_loop.py --max-replay 8192 1048576
 
+writes the table to ``book/measured/sac_loop.md`` (``--md``), which book/benchmarks.md includes.
+
 For InvertedPendulum at the paper's settings (1 seed, batch 256, one update per transition),
 prints milliseconds per transition of (a) the bare update in a ``lax.scan`` (no env, no replay
 write) and (b) one whole log interval (``Train.interval``: act, env step, replay write, update,
@@ -14,6 +16,7 @@ replay columns, which is what makes (b) grow with the capacity.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import statistics
 import time
@@ -38,9 +41,16 @@ def ms_per_transition(f, arg, n: int) -> float:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--max-replay", type=int, nargs="+", default=[8192, 2**20])
+    p.add_argument("--md", default="book/measured/sac_loop.md")
     args = p.parse_args(argv)
-    print("| replay rows | bare update | interval, no vmap | interval, vmap over 1 seed | whole replay-column copies in the compiled interval |")
-    print("|---|---|---|---|---|")
+    lines = [f"<!-- JAX_PLATFORMS=cpu .venv/bin/python benchmarks/sac_loop.py --max-replay "
+             f"{' '.join(map(str, args.max_replay))}; jax {jax.__version__}, {jax.devices()[0].platform}, "
+             f"{os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+             f"load before {os.getloadavg()[0]:.1f} -->",
+             "| replay rows | bare update | interval, no vmap | interval, vmap over 1 seed "
+             "| whole replay-column copies in the compiled interval |",
+             "|---|---|---|---|---|"]
+    print("\n".join(lines[1:]), flush=True)
     for cap in args.max_replay:
         c = Config("inverted_pendulum", agent="sac", budget="paper", seeds=1, total_steps=4000, num_evals=5,
                    eval_envs=1, max_replay=cap)
@@ -63,8 +73,12 @@ def main(argv=None) -> None:
         vmapped = jax.jit(tr.advance)
         hlo = jax.jit(tr.advance, donate_argnums=0).lower(jax.eval_shape(tr.start, keys)).compile().as_text()
         copies = sum(1 for line in hlo.splitlines() if re.search(rf"\[1,{cap},.*\]\S* copy\(", line))
-        print(f"| {cap:,} | {ms_per_transition(jax.jit(bare), rs, n):.2f} ms | {ms_per_transition(unvmapped, rs, n):.2f} ms "
-              f"| {ms_per_transition(vmapped, rs, n):.2f} ms | {copies} |", flush=True)
+        lines.append(f"| {cap:,} | {ms_per_transition(jax.jit(bare), rs, n):.2f} ms "
+                     f"| {ms_per_transition(unvmapped, rs, n):.2f} ms | {ms_per_transition(vmapped, rs, n):.2f} ms "
+                     f"| {copies} |")
+        print(lines[-1], flush=True)
+    with open(args.md, "w") as f:
+        f.write("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

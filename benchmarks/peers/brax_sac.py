@@ -1,7 +1,14 @@
 """Peer baseline: Brax's own SAC trainer (``brax.training.agents.sac.train``), thin CLI runner.
 
 Run with the peer venv, not ours (brax 0.14.2's trainer needs ``jax.device_put_replicated``,
-which jax 0.10 removed; google/brax#671)::
+which jax 0.10 removed; google/brax#671). Make it with MuJoCo pinned to our lock's version
+(brax 0.14.2's ``generalized`` pipeline fails on MuJoCo 4.1: ``MjModel`` has no ``geom_solmix``)::
+
+    python3 -m venv /work/peers/brax-sac
+    /work/peers/brax-sac/bin/pip install jax==0.9.2 jaxlib==0.9.2 brax==0.14.2 mujoco==4.0.1 \
+        mujoco-core==4.0.1 mujoco-studio==4.0.1 mujoco-studio-wasm==4.0.1 mujoco-mjx==3.17.0
+
+and run it as::
 
     /work/peers/brax-sac/bin/python benchmarks/peers/brax_sac.py --env inverted_pendulum \
         --transitions 10000 --action-repeat 4 --discounting 0.95 --min-replay-size 512 \
