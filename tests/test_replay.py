@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from dimreturn import replay as rb
@@ -69,12 +70,11 @@ def test_packed_rows_round_trip_every_field_exactly():
         assert got.dtype == want.dtype and got.shape == want.shape
         np.testing.assert_array_equal(np.asarray(got).view(np.uint8), np.asarray(want).view(np.uint8))
     one = rb.take(buf, jnp.int32(2), jnp.int32(1))
-    assert int(one["action"]) == int(rows[2]["action"][1]) and bool(one["snapshot"][1]) == bool(rows[2]["snapshot"][1][1])
+    assert int(one["action"]) == int(rows[2]["action"][1])
+    assert bool(one["snapshot"][1]) == bool(rows[2]["snapshot"][1][1])
 
 
 def test_unsupported_field_dtype_is_refused():
-    import pytest
-
     with pytest.raises(TypeError, match="float16"):
         rb.init({"obs": jnp.zeros((1, 2), jnp.float16)}, 4)
 

@@ -10,8 +10,8 @@ every field bit-cast to ``uint32`` and laid side by side in one array ``[capacit
 width]``, as brax's replay stores its transitions. One array means one in-place write per env
 step and one gather per minibatch; with a field per array, XLA's CPU backend copied whole
 replay columns on every step for a single seed (``benchmarks/sac_loop.py``). Bit-casting is
-exact (an 8-byte dtype, under ``jax_enable_x64``, takes two words); booleans are stored as 0/1. :func:`take` and :func:`fields`
-give the fields back.
+exact (an 8-byte dtype, under ``jax_enable_x64``, takes two words); booleans are stored as 0/1.
+:func:`take` and :func:`fields` give the fields back.
 """
 
 from __future__ import annotations
@@ -61,9 +61,10 @@ def _pack(layout: Layout, row: Any) -> jax.Array:
     """A row pytree (leading axis num_envs) as ``uint32 [num_envs, width]``."""
     leaves = layout.treedef.flatten_up_to(row)
     n = jnp.shape(leaves[0])[0]
-    words = [jax.lax.bitcast_convert_type(jnp.asarray(x).astype(jnp.uint32) if d == np.bool_ else jnp.asarray(x, d),
-                                          jnp.uint32).reshape(n, -1)
-             for x, d in zip(leaves, layout.dtypes)]
+    def word(x, d):
+        return jnp.asarray(x, jnp.uint32) if d == np.bool_ else jax.lax.bitcast_convert_type(jnp.asarray(x, d), jnp.uint32)
+
+    words = [word(x, d).reshape(n, -1) for x, d in zip(leaves, layout.dtypes)]
     return jnp.concatenate(words, axis=-1)
 
 
