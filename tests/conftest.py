@@ -2,14 +2,24 @@ import os
 import sys
 import tempfile
 
+import pytest
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 sys.path.insert(0, os.path.dirname(__file__))  # tests/toy.py
 
-# The sweeps the tests run (the book's notebooks among them) compile into a JAX cache of this
-# test session only, shared by the xdist workers and the notebooks' kernels (they inherit the
-# environment): the suite takes as long here as on a clean machine, whatever ~/.cache holds.
+# Every program the tests compile (the book's notebooks among them) goes into a JAX cache of
+# this test session only, shared by the xdist workers and the notebooks' kernels (they inherit
+# the environment): a smoke run a unit test compiled is read back when a notebook trains the same
+# config, and the suite takes as long here as on a clean machine, whatever ~/.cache holds.
 _SESSION = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
 os.environ.setdefault("DIMRETURN_JAX_CACHE", os.path.join(tempfile.gettempdir(), "dimreturn-test-jax", _SESSION))
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _session_compilation_cache():
+    from dimreturn.compile_cache import enable_compilation_cache
+
+    enable_compilation_cache()
 
 
 def pytest_configure(config):

@@ -23,7 +23,7 @@ from dimreturn.config import Config
 from dimreturn.dqn import PatchConv, expansion_target, greedy_retrace_target, greedy_traces
 from dimreturn.records import DQN_METRICS
 from dimreturn.train import Train
-from programs import FAST, compiled_program
+from programs import compiled_program
 
 SECOND_GAME = "space_invaders"  # the cheapest of the other three to compile (14 s vs 30 s)
 G = 0.9
@@ -120,7 +120,7 @@ def warm(env_name: str, expansion: str, horizon: int):
         cfg = Config(env_name, agent="dqn", expansion=expansion, horizon=horizon, budget="smoke",
                      min_replay=256, total_steps=256 + 4)
         tr = Train(cfg)
-        rs = jax.jit(lambda k: tr.warmup(tr.init(k))).lower(jax.random.PRNGKey(3)).compile(FAST)(jax.random.PRNGKey(3))
+        rs = jax.jit(lambda k: tr.warmup(tr.init(k))).lower(jax.random.PRNGKey(3)).compile(cfg.compiler_options)(jax.random.PRNGKey(3))
         _WARM[key] = (tr, rs)
     return _WARM[key]
 

@@ -170,6 +170,9 @@ class BudgetSpec:
     ensemble_pretrain_steps: int | None = None
     dqn_eps_steps: int | None = None
     dqn_target_period: int | None = None
+    #: False: XLA compiles the run without its backend optimisation passes (``compiler_options``).
+    #: For the smoke budget, whose numbers mean nothing and whose runs are mostly compile time.
+    xla_optimization: bool = True
 
 
 BUDGETS: dict[str, BudgetSpec] = {
@@ -177,7 +180,7 @@ BUDGETS: dict[str, BudgetSpec] = {
     "smoke": BudgetSpec(
         "smoke", seeds=2, eval_envs=2, steps_cap={e: 96 for e in ENVS}, num_envs_cap=2,
         min_replay=32, batch_size=16, max_replay=512, episode_length=60, num_evals=2,
-        ensemble_pretrain_steps=4, dqn_eps_steps=64, dqn_target_period=16,
+        ensemble_pretrain_steps=4, dqn_eps_steps=64, dqn_target_period=16, xla_optimization=False,
     ),
     # A CPU machine: the small envs at paper scale, the large ones shortened; fewer seeds.
     "quick": BudgetSpec(
@@ -377,6 +380,12 @@ class Config:
         """Stable record key: hash of the canonical config and the schema version."""
         payload = f"v{SCHEMA_VERSION}:{self.to_json()}".encode()
         return hashlib.sha256(payload).hexdigest()[:16]
+
+    @property
+    def compiler_options(self) -> dict[str, Any]:
+        """XLA options for compiling this config's run: none, or at a budget without
+        ``xla_optimization`` (smoke) the backend's optimisation passes off."""
+        return {} if BUDGETS[self.budget].xla_optimization else {"xla_backend_optimization_level": 0}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Config":

@@ -269,7 +269,10 @@ class Train:
         over env steps and updates): the host sees the carry once per interval, which is where
         the progress bar updates, and the executables hold no host callback, so JAX's
         persistent compilation cache can keep them for the next run of the same config.
+        ``compiler_options``: XLA's, default the config's (:attr:`Config.compiler_options`).
         """
+        if compiler_options is None:
+            compiler_options = self.config.compiler_options
         start = jax.jit(self.start).lower(keys).compile(compiler_options)
         shapes = jax.eval_shape(self.start, keys)
         advance = jax.jit(self.advance, donate_argnums=0).lower(shapes).compile(compiler_options)
