@@ -9,8 +9,9 @@ For InvertedPendulum at the paper's settings (1 seed, batch 256, one update per 
 prints milliseconds per transition of (a) the bare update in a ``lax.scan`` (no env, no replay
 write) and (b) one whole log interval (``Train.interval``: act, env step, replay write, update,
 divergence check, evaluation), unvmapped and vmapped over one seed, for each replay capacity;
-medians of 3 after a warm-up run. The optimised HLO of (b) is searched for copies of whole
-replay columns, which is what makes (b) grow with the capacity.
+medians of 3 after a warm-up run. A one-seed run's ``Train.advance`` is the unvmapped one. The
+optimised HLO of both is searched for copies of whole replay columns, which is what would make
+(b) grow with the capacity.
 """
 
 from __future__ import annotations
@@ -70,9 +71,12 @@ def main(argv=None) -> None:
             return jax.lax.scan(body, r0.agent, jax.random.split(r0.key, n))[1]
 
         unvmapped = jax.jit(lambda r: tr.interval(one(r)))
-        vmapped = jax.jit(tr.advance)
-        hlo = jax.jit(tr.advance, donate_argnums=0).lower(jax.eval_shape(tr.start, keys)).compile().as_text()
-        copies = sum(1 for line in hlo.splitlines() if re.search(rf"\[1,{cap},.*\]\S* copy\(", line))
+        vmapped = jax.jit(jax.vmap(tr.interval))
+        shapes = jax.eval_shape(tr.start, keys)
+        copies = 0
+        for program in (tr.advance, jax.vmap(tr.interval)):
+            hlo = jax.jit(program, donate_argnums=0).lower(shapes).compile().as_text()
+            copies += sum(1 for line in hlo.splitlines() if re.search(rf"\[(1,)?{cap},.*\]\S* copy\(", line))
         lines.append(f"| {cap:,} | {ms_per_transition(jax.jit(bare), rs, n):.2f} ms "
                      f"| {ms_per_transition(unvmapped, rs, n):.2f} ms | {ms_per_transition(vmapped, rs, n):.2f} ms "
                      f"| {copies} |")

@@ -66,9 +66,20 @@ def test_dqn_main_is_minatar_with_ce_oracle_and_retrace():
 
 
 def test_particles_per_method():
-    for c in GRIDS["sac_particles"].configs("paper"):
-        expected = {"critic": 30, "actor": 10, "none": 1}[c.expansion]
-        assert c.particles == expected, c.method
+    for budget in ("paper", "quick"):
+        for c in GRIDS["sac_particles"].configs(budget):
+            expected = {"critic": 30, "actor": 10, "none": 1}[c.expansion]
+            assert c.particles == expected, (budget, c.method)
+        assert not any("particles per target" in line for line in GRIDS["sac_particles"].dropped(budget))
+
+
+def test_smoke_caps_the_particles_and_says_so():
+    grid = GRIDS["sac_particles"]
+    assert {c.particles for c in grid.configs("smoke") if c.horizon} == {2}
+    assert grid.particles_at("smoke") == {m: 2 for m in grid.particles}
+    assert ("sac_particles at smoke: particles per target 2 for ce-oracle, 2 for ce-ensemble, 2 for ae-oracle, "
+            "2 for ae-ensemble (the paper has 30 for ce-oracle, 30 for ce-ensemble, 10 for ae-oracle, "
+            "10 for ae-ensemble)") in grid.dropped("smoke")
 
 
 def test_discount_grid_gammas_and_shared_points():
@@ -103,7 +114,9 @@ def test_smaller_budgets_are_subsets_of_the_paper_grid(name):
     strip = lambda cs: {(c.env, c.agent, c.method, c.horizon, c.particles, c.gamma) for c in cs}  # noqa: E731
     paper = strip(grid.configs("paper"))
     assert strip(grid.configs("quick")) <= paper
-    assert strip(grid.configs("smoke")) <= paper
+    # smoke caps the particles per target (test_smoke_caps_the_particles_and_says_so)
+    drop_particles = lambda points: {p[:4] + p[5:] for p in points}  # noqa: E731
+    assert drop_particles(strip(grid.configs("smoke"))) <= drop_particles(paper)
 
 
 def test_smoke_keeps_every_method_code_path():

@@ -15,6 +15,7 @@ baselines) share the stored records, because a record's key is its config's hash
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
@@ -41,6 +42,7 @@ class Scope:
     envs: tuple[str, ...] | None = None
     horizons: tuple[int, ...] | None = None
     gammas: tuple[float, ...] | None = None
+    particles: int | None = None  # at most this many particles per target
 
 
 @dataclass(frozen=True)
@@ -109,12 +111,17 @@ class Grid:
                             expansion, model = METHODS[method]
                             c = Config(env=env, agent=agent, expansion=expansion if horizon else "none",
                                        model=model, horizon=horizon,
-                                       particles=self.particles.get(method, 1) if horizon else 1,
+                                       particles=self.particles_at(budget).get(method, 1) if horizon else 1,
                                        gamma=gamma, seeds=seeds, budget=budget, target_analysis=analysis)
                             configs.setdefault(c.key, c)
         resolved = dict(envs=envs, methods=methods, horizons=horizons, gammas=gammas)
         return Resolved(self, budget, envs, methods, horizons, gammas, seeds, tuple(configs.values()),
                         tuple(self._dropped(budget, resolved, seeds, tuple(configs.values()))))
+
+    def particles_at(self, budget: str) -> dict[str, int]:
+        """Particles per target for each method with more than one, at ``budget`` (its scope's cap)."""
+        cap = self.scopes.get(budget, Scope()).particles
+        return {m: n if cap is None else min(n, cap) for m, n in self.particles.items()}
 
     def configs(self, budget: str, **overrides) -> list[Config]:
         """The configs of :meth:`resolve`, baselines (H = 0) first within each env."""
@@ -150,6 +157,10 @@ class Grid:
             if gone:
                 lines.append(f"{self.name} at {budget}: {axis} {', '.join(map(str, gone))} "
                              f"left out (the paper has {', '.join(map(str, full))})")
+        if self.particles_at(budget) != dict(self.particles) and any(kept["horizons"]):
+            here = ", ".join(f"{n} for {m}" for m, n in self.particles_at(budget).items() if m in kept["methods"])
+            paper = ", ".join(f"{n} for {m}" for m, n in self.particles.items() if m in kept["methods"])
+            lines.append(f"{self.name} at {budget}: particles per target {here} (the paper has {paper})")
         paper_seeds = Config(env=self.envs[0], agent=self.agents[0], budget="paper").seeds
         if configs and configs[0].seeds != paper_seeds:
             lines.append(f"{self.name} at {budget}: {configs[0].seeds} seeds per run (the paper has {paper_seeds})")
@@ -191,10 +202,14 @@ def _grids() -> dict[str, Grid]:
                # oracle's stored key is exercised too.
                scopes={"smoke": Scope(envs=("breakout", "freeway"), horizons=SMOKE_HORIZONS),
                        "quick": Scope(envs=("breakout", "freeway"), horizons=QUICK_HORIZONS)})
+    # smoke: two particles run the averaging over particles; a smoke run compiles unoptimised,
+    # and at 10 particles actor expansion's backward pass through the simulator would make it
+    # the longest run of the book.
     particles = Grid("sac_particles", "fig:sac_particles", ("sac",), CONTINUOUS_ENVS,
                      ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble"), PAPER_HORIZONS,
                      particles={"ce-oracle": 30, "ce-ensemble": 30, "ae-oracle": 10, "ae-ensemble": 10},
-                     scopes=_continuous_scopes())
+                     scopes={**_continuous_scopes(),
+                             "smoke": dataclasses.replace(_continuous_scopes()["smoke"], particles=2)})
     discount = Grid("discount", "fig:different_discount", ("sac",), ("inverted_pendulum",),
                     ("ce-oracle", "retrace"), PAPER_HORIZONS, gammas=(0.9, 0.95, 0.99),
                     scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.9, 0.99)),

@@ -122,7 +122,10 @@ class Train:
         nxt = jax.vmap(self.env.step)(rs.env_state, action)
         row = self._row(rs.env_state, action, extras, nxt)
         done = nxt.terminated | nxt.truncated
-        fresh = jax.vmap(self.env.reset)(jax.random.split(key, n))
+        # A fresh start for every env whose episode ended. Most steps end none: then the resets
+        # are skipped (a real branch for one seed; under the seed vmap both sides run).
+        fresh = jax.lax.cond(done.any(), lambda k: jax.vmap(self.env.reset)(jax.random.split(k, n)),
+                             lambda k: nxt, key)
         env_state = jax.vmap(tree_where)(done, fresh, nxt)
         ep_return = rs.ep_return + nxt.reward
         finished = jnp.where(done, ep_return, 0.0)
@@ -185,18 +188,24 @@ class Train:
         m = self.config.eval_envs
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(self.env.reset)(jax.random.split(k_reset, m))
+        step_keys = jax.random.split(k_act, self.env.episode_steps)
 
-        def body(carry, k):
-            state, ret, done = carry
-            keys = jax.random.split(k, m)
+        def body(carry):
+            i, state, ret, done = carry
+            keys = jax.random.split(step_keys[i], m)
             action = jax.vmap(lambda o, kk: self.agent.eval_act(rs.agent, rs.norm, o, kk))(state.obs, keys)
             nxt = jax.vmap(self.env.step)(state, action)
             ret = ret + jnp.where(done, 0.0, nxt.reward)
             nxt = jax.vmap(tree_where)(done, state, nxt)  # finished episodes stay put
-            return (nxt, ret, done | nxt.terminated | nxt.truncated), None
+            return i + 1, nxt, ret, done | nxt.terminated | nxt.truncated
 
-        (_, ret, _), _ = jax.lax.scan(body, (state, jnp.zeros(m), jnp.zeros(m, bool)),
-                                      jax.random.split(k_act, self.env.episode_steps))
+        # Until every episode has ended (at the latest, the time limit): the steps after that
+        # would add nothing.
+        def running(carry):
+            i, _, _, done = carry
+            return (i < self.env.episode_steps) & ~done.all()
+
+        _, _, ret, _ = jax.lax.while_loop(running, body, (jnp.int32(0), state, jnp.zeros(m), jnp.zeros(m, bool)))
         return ret.mean()
 
     def interval(self, rs: RunnerState) -> tuple[RunnerState, dict]:
@@ -255,12 +264,25 @@ class Train:
     # ----- the whole run ---------------------------------------------------------------------
     def start(self, keys: jax.Array) -> RunnerState:
         """All seeds (``keys``: ``[seeds, 2]``) initialised and warmed up."""
-        rs = jax.vmap(self.init, axis_name=SEED_AXIS)(keys)
-        return jax.vmap(self.warmup, axis_name=SEED_AXIS)(rs)
+        return self._over_seeds(lambda k: self.warmup(self.init(k)))(keys)
 
     def advance(self, rs: RunnerState) -> tuple[RunnerState, dict]:
         """One log interval of all seeds; metrics ``{name: [seeds]}``."""
-        return jax.vmap(self.interval, axis_name=SEED_AXIS)(rs)
+        return self._over_seeds(self.interval)(rs)
+
+    def _over_seeds(self, f):
+        """``f`` of one seed, over the leading seed axis of its argument and results: ``vmap``;
+        for a single seed, ``f`` itself with the axis taken off and put back. A ``vmap`` of size
+        one is not free: its batched operand layouts cost about 7 % of a SAC transition on a CPU
+        (``benchmarks/sac_loop.py``, 'no vmap' against 'vmap over 1 seed')."""
+        if self.config.seeds > 1:
+            return jax.vmap(f, axis_name=SEED_AXIS)
+
+        def one(x):
+            out = f(jax.tree_util.tree_map(lambda a: a[0], x))
+            return jax.tree_util.tree_map(lambda a: a[None], out)
+
+        return one
 
     def compile(self, keys: jax.Array, compiler_options: dict | None = None):
         """The run's two executables, ``start`` and ``advance``, compiled once each.
