@@ -90,6 +90,9 @@ def test_discount_grid_gammas_and_shared_points():
     at_preset = keys(c for c in configs if c.gamma == 0.95)
     sac = keys(GRIDS["sac_main"].configs("paper", envs=["inverted_pendulum"], methods=["ce-oracle", "retrace"]))
     assert at_preset == sac
+    smoke = GRIDS["discount"].configs("smoke")
+    assert {c.gamma for c in smoke} == {0.9, 0.95}
+    assert keys(c for c in smoke if c.gamma == 0.95) <= keys(GRIDS["sac_main"].configs("smoke"))
 
 
 def test_shared_grids_reuse_records():

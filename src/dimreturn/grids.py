@@ -212,7 +212,8 @@ def _grids() -> dict[str, Grid]:
                              "smoke": dataclasses.replace(_continuous_scopes()["smoke"], particles=2)})
     discount = Grid("discount", "fig:different_discount", ("sac",), ("inverted_pendulum",),
                     ("ce-oracle", "retrace"), PAPER_HORIZONS, gammas=(0.9, 0.95, 0.99),
-                    scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.9, 0.99)),
+                    # smoke: the preset's 0.95 (those runs are sac_main's) and one other
+                    scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.9, 0.95)),
                             "quick": Scope(horizons=QUICK_HORIZONS)})
     # Q3: plain SAC (H = 0) runs that measure the H-step target distributions, for every H of
     # the analysis, at each checkpoint inside the training program.
