@@ -371,4 +371,4 @@ def test_python_dash_m_entry_point(tmp_path):
     out = subprocess.run([sys.executable, "-m", "dimreturn.sweep", "discount", "--budget", "smoke", "--dry-run",
                           "--results", str(tmp_path)], capture_output=True, text=True, check=True)
     assert out.stdout.count("missing") == len(GRIDS["discount"].configs("smoke"))
-    assert "gamma=0.9" in out.stdout and "gammas 0.95 left out" in out.stdout
+    assert "gamma=0.9" in out.stdout and "gammas 0.99 left out" in out.stdout
