@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 
 from dimreturn import config, envs
+from dimreturn.compile_cache import UNOPTIMIZED
 from dimreturn.envs.cartpole import swingup_reward, tolerance
 
 BATCH, STEPS = 4, 64  # 256 transitions per env: several episodes of the short ones
 TOL = 1e-5
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
+FAST_COMPILE = dict(UNOPTIMIZED)
 
 
 def compile_fast(fn, *args):

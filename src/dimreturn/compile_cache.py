@@ -12,6 +12,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+#: XLA compiler options without the backend's optimisation passes: for programs whose compile
+#: time matters more than their run time (smoke runs, one-off helpers).
+UNOPTIMIZED = {"xla_backend_optimization_level": 0}
+
 #: Environment variable naming the cache directory; "off" disables the cache.
 CACHE_ENV = "DIMRETURN_JAX_CACHE"
 

@@ -385,7 +385,9 @@ class Config:
     def compiler_options(self) -> dict[str, Any]:
         """XLA options for compiling this config's run: none, or at a budget without
         ``xla_optimization`` (smoke) the backend's optimisation passes off."""
-        return {} if BUDGETS[self.budget].xla_optimization else {"xla_backend_optimization_level": 0}
+        from dimreturn.compile_cache import UNOPTIMIZED
+
+        return {} if BUDGETS[self.budget].xla_optimization else dict(UNOPTIMIZED)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Config":

@@ -272,9 +272,9 @@ class Train:
 
     def _over_seeds(self, f):
         """``f`` of one seed, over the leading seed axis of its argument and results: ``vmap``;
-        for a single seed, ``f`` itself with the axis taken off and put back. A ``vmap`` of size
-        one is not free: its batched operand layouts cost about 7 % of a SAC transition on a CPU
-        (``benchmarks/sac_loop.py``, 'no vmap' against 'vmap over 1 seed')."""
+        for a single seed, ``f`` itself with the axis taken off and put back, since a ``vmap`` of
+        size one batches every operand's layout for nothing (``benchmarks/sac_loop.py`` times both:
+        5.11 against 5.46 ms per SAC transition on one CPU run, within the noise on another)."""
         if self.config.seeds > 1:
             return jax.vmap(f, axis_name=SEED_AXIS)
 

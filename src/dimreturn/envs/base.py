@@ -145,7 +145,9 @@ class SnapshotLayout:
         if self._template is None:
             # A compiled executable runs on concrete values even while a caller is being traced
             # (restore inside jit); it needs no speed, so it is compiled without optimisation.
-            compiled = jax.jit(self._make_template).lower().compile({"xla_backend_optimization_level": 0})
+            from dimreturn.compile_cache import UNOPTIMIZED
+
+            compiled = jax.jit(self._make_template).lower().compile(dict(UNOPTIMIZED))
             self._template = [strong(x) for x in jax.tree_util.tree_leaves(compiled())]
         return self._template
 
