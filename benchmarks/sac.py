@@ -223,15 +223,27 @@ def learning(args) -> dict:
             finals.append(b["final_eval_return"])
             times.append(b["total_wall_seconds"])
         row["brax-sac"] = dict(final_iqm=float(iqm(np.array(finals))), finals=finals, run_s=sum(times))
-        out[env] = dict(budget=budget, seeds=base.seeds, transitions=base.total_steps, results=row)
-    return dict(machine=machine(), learning=out)
+        out[env] = dict(budget=budget, seeds=base.seeds, transitions=base.total_steps, particles=ce3.particles,
+                        results=row, machine=machine(), date=time.strftime("%Y-%m-%d"),
+                        command="python benchmarks/sac.py " + " ".join(sys.argv[1:]))
+    return dict(learning=out)
+
+
+def merged(mode: str, result: dict) -> dict:
+    """``learning`` runs one env at a time (each takes hours here), so a run keeps the other envs'
+    stored rows instead of overwriting them; ``speed`` always measures everything at once."""
+    path = RESULTS / f"sac_{mode}.json"
+    if mode != "learning" or not path.exists():
+        return result
+    old = json.loads(path.read_text())
+    envs = {env: {**v, "machine": v.get("machine", old.get("machine"))} for env, v in old["learning"].items()}
+    return dict(learning={**envs, **result["learning"]})
 
 
 def markdown(mode: str, r: dict) -> str:
-    m = r["machine"]
-    head = f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}.\n\n"
     if mode == "speed":
-        s = r["settings"]
+        m, s = r["machine"], r["settings"]
+        head = f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}.\n\n"
         lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
                  f"transition, medians of {s['repeats']} interleaved repeats.\n",
                  "| quantity | value | goal |", "|---|---|---|",
@@ -244,14 +256,20 @@ def markdown(mode: str, r: dict) -> str:
         for s_, v in r["seeds"].items():
             lines.append(f"| {s_} seed(s) in one program: compile / run s | {v['compile_s']:.1f} / {v['run_s']:.1f} | |")
         return "\n".join(lines) + "\n"
-    lines = [head, "| env (budget, transitions, seeds) | ours SAC H=0 | ours SAC-CE-oracle H=3 | brax SAC |",
+    lines = ["| env (budget, transitions, seeds) | ours SAC H=0 | ours SAC-CE-oracle H=3 | brax SAC |",
              "|---|---|---|---|"]
+    runs = []
     for env, v in r["learning"].items():
         res = v["results"]
         lines.append(f"| {env} ({v['budget']}, {v['transitions']}, {v['seeds']}) | "
                      f"{res['sac']['final_iqm']:.1f} | {res['sac-ce-oracle-h3']['final_iqm']:.1f} | "
                      f"{res['brax-sac']['final_iqm']:.1f} |")
-    return "\n".join(lines) + "\n\nFinal IQM eval return over seeds.\n"
+        m = v["machine"]
+        runs.append(f"- {env}: `{v.get('command', 'python benchmarks/sac.py learning')}`"
+                    f"{', ' + v['date'] if 'date' in v else ''}; {m['cpu']} ({m['cores']} cores), {m['device']}, "
+                    f"load before {m['load_before']:.1f}; CE with {v.get('particles', 1)} particle(s) per target.")
+    return ("\n".join(lines) + "\n\nFinal IQM eval return over seeds (maximum 1000 for both envs).\n\n"
+            + "\n".join(runs) + "\n")
 
 
 def main(argv=None) -> int:
@@ -265,6 +283,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     result = speed(args) if args.mode == "speed" else learning(args)
     RESULTS.mkdir(exist_ok=True)
+    result = merged(args.mode, result)
     (RESULTS / f"sac_{args.mode}.json").write_text(json.dumps(result, indent=1, default=str))
     md = markdown(args.mode, result)
     (RESULTS / f"sac_{args.mode}.md").write_text(md)

@@ -92,3 +92,18 @@ def test_one_seed_program_matches_the_vmapped_one():
     for k in m1:
         assert m1[k].shape == m2[k].shape == (1,), k
         np.testing.assert_allclose(m1[k], m2[k], rtol=1e-4, atol=1e-5, err_msg=k)
+
+
+@pytest.mark.parametrize("budget", ["smoke", "quick", "paper"])
+def test_only_smoke_compiles_unoptimised_and_not_backprop_through_the_simulator(budget):
+    from dimreturn.compile_cache import UNOPTIMIZED
+
+    def options(**kw):
+        return Config("inverted_pendulum", agent="sac", horizon=3, budget=budget, **kw).compiler_options
+
+    smoke = budget == "smoke"
+    for kw in (dict(expansion="critic", model="oracle"), dict(expansion="critic", model="ensemble"),
+               dict(expansion="actor", model="ensemble"), dict(expansion="retrace")):
+        assert options(**kw) == (UNOPTIMIZED if smoke else {}), kw
+    # Actor expansion through the oracle differentiates the simulator: optimised at every budget.
+    assert options(expansion="actor", model="oracle") == {}

@@ -384,10 +384,16 @@ class Config:
     @property
     def compiler_options(self) -> dict[str, Any]:
         """XLA options for compiling this config's run: none, or at a budget without
-        ``xla_optimization`` (smoke) the backend's optimisation passes off."""
+        ``xla_optimization`` (smoke) the backend's optimisation passes off — except for actor
+        expansion through the oracle, whose back-propagation through the simulator runs 4-5x
+        slower unoptimised, more than the compile saves (smoke SAC-AE-oracle H=3 on
+        InvertedPendulum, 2 particles: compile 62 s + run 57 s unoptimised, 79 + 12 s optimised;
+        SAC-CE-ensemble: 45 + 11 s unoptimised, 67 + 5 s optimised)."""
         from dimreturn.compile_cache import UNOPTIMIZED
 
-        return {} if BUDGETS[self.budget].xla_optimization else dict(UNOPTIMIZED)
+        backprop_through_simulator = self.expansion == "actor" and self.model == "oracle"
+        optimise = BUDGETS[self.budget].xla_optimization or backprop_through_simulator
+        return {} if optimise else dict(UNOPTIMIZED)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Config":

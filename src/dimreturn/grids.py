@@ -202,9 +202,8 @@ def _grids() -> dict[str, Grid]:
                # oracle's stored key is exercised too.
                scopes={"smoke": Scope(envs=("breakout", "freeway"), horizons=SMOKE_HORIZONS),
                        "quick": Scope(envs=("breakout", "freeway"), horizons=QUICK_HORIZONS)})
-    # smoke: two particles run the averaging over particles; a smoke run compiles unoptimised,
-    # and at 10 particles actor expansion's backward pass through the simulator would make it
-    # the longest run of the book.
+    # smoke: two particles run the averaging over particles; at 10, actor expansion's backward
+    # pass through the simulator made it the longest run of the book.
     particles = Grid("sac_particles", "fig:sac_particles", ("sac",), CONTINUOUS_ENVS,
                      ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble"), PAPER_HORIZONS,
                      particles={"ce-oracle": 30, "ce-ensemble": 30, "ae-oracle": 10, "ae-ensemble": 10},
