@@ -106,10 +106,11 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
 
 
 class PoisonedAgent:
-    """Wraps an agent: from step ``at`` on, seed 0's critic loss is NaN (an injected divergence)."""
+    """Wraps an agent: from step ``at`` on, seed 0's ``metric`` (default its critic loss) is
+    NaN, and so is every parameter its update returns (an injected divergence)."""
 
-    def __init__(self, inner, at):
-        self.inner, self.at = inner, at
+    def __init__(self, inner, at, metric="critic_loss"):
+        self.inner, self.at, self.metric = inner, at, metric
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -117,7 +118,8 @@ class PoisonedAgent:
     def update(self, state, norm, replay, key, step):
         new, metrics = self.inner.update(state, norm, replay, key, step)
         poison = (jax.lax.axis_index(SEED_AXIS) == 0) & (step >= self.at)
-        metrics["critic_loss"] = jnp.where(poison, jnp.nan, metrics["critic_loss"])
+        metrics[self.metric] = jnp.where(poison, jnp.nan, metrics[self.metric])
+        new = new.replace(params=jax.tree_util.tree_map(lambda x: jnp.where(poison, jnp.nan, x), new.params))
         return new, metrics
 
 
@@ -134,3 +136,44 @@ def test_divergence_terminates_only_that_seed():
     assert m[m.seed == 0].step.max() <= at < m[m.seed == 1].step.max()
     assert len(m[m.seed == 1]) == cfg.num_evals
     assert np.isfinite(m[m.seed == 1].critic_loss).all()
+
+
+def test_a_non_finite_gradient_freezes_that_seed_at_its_last_finite_update():
+    """The NaN update is never applied: seed 0 keeps the parameters of its last finite update
+    through the following intervals, while seed 1 trains on."""
+    cfg = Config("inverted_pendulum", agent="sac", budget="smoke", num_evals=4, total_steps=32 + 64)
+    tr = Train(cfg, env=LinearEnv())
+    at = 48  # the end of the first log interval (warm-up 32, intervals of 16)
+    tr.agent = PoisonedAgent(tr.agent, at, metric="actor_grad_std")
+    keys = tr.keys()
+    start, advance = tr.compile(keys)
+    rs = start(keys)
+    policies = []
+    for _ in range(tr.schedule.num_intervals):
+        rs, _ = advance(rs)
+        policies.append(jax.tree_util.tree_map(np.asarray, rs.agent.params.policy))
+    assert int(rs.reason[0]) == 2 and int(rs.terminated_at[0]) == at and int(rs.reason[1]) == 0
+    for a, b, c in zip(*(jax.tree_util.tree_leaves(p) for p in (policies[0], policies[1], policies[-1]))):
+        assert np.isfinite(a[0]).all()
+        np.testing.assert_array_equal(a[0], c[0])  # frozen from the first poisoned update on
+        assert not np.array_equal(a[1], b[1])  # the other seed still learns
+    fate = {s.seed: s for s in tr.execute((start, advance), keys)[1].seeds}
+    assert fate[0].status == "diverged" and fate[0].reason == "non-finite gradient" and fate[0].terminated_at == at
+    assert fate[1].status == "ok"
+
+
+def test_the_gradient_std_flags_an_update_before_a_parameter_can_overflow():
+    """Why no parameter is checked (``Train._update``): a finite gradient element whose square
+    overflows float32 already makes the gradient's std non-finite; NaN and inf elements make
+    every statistic non-finite."""
+    from dimreturn.train_utils import grad_stats
+
+    grads = {"w": jnp.zeros((16, 16)), "b": jnp.zeros(16)}
+
+    def stats(x):
+        return {k: bool(jnp.isfinite(v)) for k, v in grad_stats({**grads, "b": grads["b"].at[3].set(x)}).items()}
+
+    assert stats(1e3) == {"mean": True, "abs_mean": True, "std": True}
+    assert stats(1e20) == {"mean": True, "abs_mean": True, "std": False}
+    assert stats(jnp.inf) == {"mean": False, "abs_mean": False, "std": False}
+    assert stats(jnp.nan) == {"mean": False, "abs_mean": False, "std": False}

@@ -8,8 +8,9 @@ seed diverged), never per step.
 
 Per interval and seed: ``steps_per_interval`` vectorised env steps, each followed by
 ``num_envs * updates_per_step`` gradient updates (one per collected transition), then an
-evaluation. A seed whose loss, gradient or parameters become non-finite is frozen from that
-update on and recorded as terminated at that step; the other seeds run on.
+evaluation. A seed whose loss or gradient becomes non-finite is frozen from that update on
+(its parameters stay those of its last finite update) and recorded as terminated at that step;
+the other seeds run on.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from dimreturn.train_utils import all_finite
 SEED_AXIS = "seed"
 
 # Reason codes stored in the carry (0 = alive).
-_REASON = {1: DIVERGENCE_REASONS[0], 2: DIVERGENCE_REASONS[1], 3: DIVERGENCE_REASONS[2]}
+_REASON = {1: DIVERGENCE_REASONS[0], 2: DIVERGENCE_REASONS[1]}
 
 
 @struct.dataclass
@@ -169,12 +170,21 @@ class Train:
         return rs
 
     def _update(self, rs: RunnerState, key: jax.Array):
-        """One gradient update with divergence detection: a non-finite seed is frozen."""
+        """One gradient update with divergence detection: a non-finite seed is frozen.
+
+        Detection reads the losses and the gradient statistics (mean, mean |g| and std over all
+        parameters of each network), scalars the update computes anyway. That covers the
+        parameters too: the new parameters are the old ones plus an optimiser step, which is
+        finite when the gradient is — and the gradient's std overflows to inf (|g| > ~1e19)
+        long before an Adam step could overflow a parameter; the temperature's gradient is its
+        loss. Checking every leaf of the new state instead cost ~9% of a one-seed CPU SAC
+        transition (side by side, 7 interleaved rounds: it read every parameter and optimiser
+        moment again and kept XLA from fusing the freeze below into the optimiser's update).
+        """
         new, metrics = self.agent.update(rs.agent, rs.norm, rs.replay, key, rs.step)
         loss_ok = all_finite([v for k, v in metrics.items() if k.endswith("_loss")])
         grad_ok = all_finite([v for k, v in metrics.items() if "_grad_" in k])
-        param_ok = all_finite(new)
-        reason = jnp.where(~loss_ok, 1, jnp.where(~grad_ok, 2, jnp.where(~param_ok, 3, 0)))
+        reason = jnp.where(~loss_ok, 1, jnp.where(~grad_ok, 2, 0))
         alive = rs.reason == 0
         fail = alive & (reason > 0)
         keep = alive & (reason == 0)
