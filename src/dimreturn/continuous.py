@@ -278,8 +278,9 @@ class ContinuousAgent:
     def update(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array, step: jax.Array):
         """Critic, actor, temperature and target updates on one minibatch (one per transition).
 
-        All three losses see the parameters from before this update, except that the actor
-        sees the freshly updated critic (as in brax's SAC).
+        All three losses see the parameters from before this update (the actor's objective the
+        old critic and temperature); then all are stepped. So do the authors' code and brax's SAC
+        (``brax.training.agents.sac`` 0.14.2), and the two gradients are independent of each other.
         """
         del step
         k_batch, k_target, k_actor = jax.random.split(key, 3)
@@ -293,13 +294,12 @@ class ContinuousAgent:
         target_in = windows if self.expansion == "retrace" else batch
         (critic_loss, (y, pvar)), cg = jax.value_and_grad(self._critic_loss, has_aux=True)(
             p.critic, p, state.model_params, norm, target_in, k_target)
-        upd, critic_opt = self.critic_tx.update(cg, state.critic_opt)
-        p = p.replace(critic=optax.apply_updates(p.critic, upd))
 
-        # Actor.
+        # Actor, eq:max_ent_actor_loss / eq:h_step_actor_loss.
         (actor_loss, logp), ag = jax.value_and_grad(self._actor_loss, has_aux=True)(
             p.policy, p, state.model_params, norm, batch, k_actor)
         upd, policy_opt = self.policy_tx.update(ag, state.policy_opt)
+        c_upd, critic_opt = self.critic_tx.update(cg, state.critic_opt)
 
         # Temperature (SAC), brax form ``alpha (-log pi(a|s) - target entropy)`` with log pi of the
         # actor's own samples (same policy parameters, so no second forward pass).
@@ -312,7 +312,7 @@ class ContinuousAgent:
             a_upd, alpha_opt = self.alpha_tx.update(g, state.alpha_opt)
             p = p.replace(log_alpha=optax.apply_updates(p.log_alpha, a_upd))
             metrics.update(alpha_loss=alpha_loss, alpha=self.alpha(p))
-        p = p.replace(policy=optax.apply_updates(p.policy, upd))
+        p = p.replace(policy=optax.apply_updates(p.policy, upd), critic=optax.apply_updates(p.critic, c_upd))
 
         # Targets (DDPG: both networks, same tau).
         p = p.replace(target_critic=soft_update(p.target_critic, p.critic, self.hp.tau))

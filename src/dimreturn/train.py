@@ -38,7 +38,7 @@ from dimreturn.train_utils import all_finite
 SEED_AXIS = "seed"
 
 # Reason codes stored in the carry (0 = alive).
-_REASON = {1: DIVERGENCE_REASONS[0], 2: DIVERGENCE_REASONS[1]}
+_REASON = dict(enumerate(DIVERGENCE_REASONS, 1))
 
 
 @struct.dataclass
