@@ -50,7 +50,12 @@ def brax_sac(peer_python: str, env: str, transitions: int, seed: int, *, action_
 
 # ----- ours -----------------------------------------------------------------------------------
 class Compiled:
-    """One config's program, compiled once; each call runs the whole schedule from new keys."""
+    """One config's program, compiled once; each call runs the whole schedule from new keys.
+
+    Besides the whole run, a call times each log interval and, apart, the evaluation that ends
+    it (the same ``Train.evaluate`` on the interval's final state, compiled on its own), so that
+    a transition rate can also be given as brax's ``training/sps`` is: a median over intervals
+    of their collection + update time, evaluations and warm-up excluded."""
 
     def __init__(self, config):
         import jax
@@ -63,6 +68,10 @@ class Compiled:
         t0 = time.perf_counter()
         self.start, self.advance = self.train.compile(keys)
         self.compile_s = time.perf_counter() - t0
+        tr = self.train
+        rs = jax.eval_shape(tr.start, keys)
+        self.evaluate = jax.jit(tr._over_seeds(lambda r: tr.evaluate(r, r.key))).lower(rs).compile(
+            tr.config.compiler_options)
 
     def __call__(self) -> dict:
         import jax
@@ -71,12 +80,21 @@ class Compiled:
         c, self.calls = self.config, self.calls + 1
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(c.seeds) + 1000 * self.calls)
         t0 = time.perf_counter()
-        rs = self.start(keys)
+        rs = jax.block_until_ready(self.start(keys))
+        intervals, evals = [], []
         for _ in range(self.train.schedule.num_intervals):
-            rs, metrics = self.advance(rs)
-        jax.block_until_ready(rs)
+            t1 = time.perf_counter()
+            rs, metrics = jax.block_until_ready(self.advance(rs))
+            intervals.append(time.perf_counter() - t1)
         run_s = time.perf_counter() - t0
-        return dict(compile_s=self.compile_s, run_s=run_s, steps_per_s=(c.total_steps - c.min_replay) / run_s)
+        for _ in range(self.train.schedule.num_intervals):  # after the run, so it is not slowed
+            t1 = time.perf_counter()
+            jax.block_until_ready(self.evaluate(rs))
+            evals.append(time.perf_counter() - t1)
+        per_interval = self.train.schedule.steps_per_interval * c.num_envs
+        train_s = statistics.median(intervals) - statistics.median(evals)
+        return dict(compile_s=self.compile_s, run_s=run_s, steps_per_s=(c.total_steps - c.min_replay) / run_s,
+                    interval_s=intervals, eval_s=evals, train_steps_per_s=per_interval / train_s)
 
 
 def ours(config) -> dict:
@@ -92,54 +110,70 @@ def ours(config) -> dict:
                 final_returns=[float(x) for x in final], curve=m.groupby("step").eval_return.mean().to_dict())
 
 
-def per_update_costs(config, repeats: int = 5, n: int = 100) -> dict:
-    """Seconds per gradient update (one seed) of ``config``, and of its raw simulator work alone:
-    ``batch * particles * horizon`` env steps from restored snapshots, in one vmapped scan."""
+def expansion_costs(base, ce, rounds: int = 7, n: int = 50) -> dict:
+    """Seconds per gradient update (one seed) of ``base`` (H=0) and of the critic-expansion config
+    ``ce``, and of the raw simulator work of one ``ce`` target: ``batch * particles * horizon``
+    env steps from restored snapshots in one vmapped scan, with zero actions (``simulator``) and
+    with the actions of the policy the target rolls out (``simulator_policy``: what any
+    implementation must compute). The four programs are compiled first and then timed in
+    interleaved rounds, so that one round's ratio ``ce / (base + simulator)`` sees one machine
+    state; the medians over rounds are reported."""
     import jax
     import jax.numpy as jnp
 
+    from dimreturn import replay as rb
     from dimreturn.train import Train
 
-    tr = Train(config.replace(seeds=1))
-    rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
-
-    @jax.jit
-    def updates(rs):
-        def body(rs, k):
-            new, m = tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step)
-            return rs.replace(agent=new), m["critic_loss"]
-        return jax.lax.scan(body, rs, jax.random.split(rs.key, n))[1]
-
-    out = {"update_s": _median_time(updates, rs, repeats) / n}
-    if config.expansion == "critic" and config.model == "oracle":
-        from dimreturn import replay as rb
-
-        env, B, P, H = tr.env, config.batch_size, config.particles, config.horizon
-        batch = rb.sample(rs.replay, jax.random.PRNGKey(1), B * P)
+    def updates_of(config):
+        tr = Train(config.replace(seeds=1))
+        rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
 
         @jax.jit
-        def raw(snapshots):
-            def body(state, _):
-                nxt = jax.vmap(env.step)(state, jnp.zeros((B * P, env.action_size)))
+        def updates(rs):
+            def body(rs, k):
+                new, m = tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step)
+                return rs.replace(agent=new), m["critic_loss"]
+            return jax.lax.scan(body, rs, jax.random.split(rs.key, n))[1]
+        return tr, rs, updates
+
+    _, rs0, updates0 = updates_of(base)
+    tr, rs, updates = updates_of(ce)
+    env, B, P, H = tr.env, ce.batch_size, ce.particles, ce.horizon
+    snapshots = rb.sample(rs.replay, jax.random.PRNGKey(1), B * P)["next_snapshot"]
+    params = rs.agent.params
+
+    def simulator(with_policy: bool):
+        @jax.jit
+        def raw(snapshots, key):
+            def body(state, k):
+                if with_policy:
+                    action, _ = jax.vmap(lambda o, kk: tr.agent._target_action(params, rs.norm(o), kk))(
+                        state.obs, jax.random.split(k, B * P))
+                else:
+                    action = jnp.zeros((B * P, env.action_size))
+                nxt = jax.vmap(env.step)(state, action)
                 return nxt, nxt.reward
             states = jax.vmap(env.restore)(snapshots)
-            return jax.lax.scan(body, states, None, length=H)[1]
+            return jax.lax.scan(body, states, jax.random.split(key, H))[1]
+        return raw
 
-        t_sim = _median_time(raw, batch["next_snapshot"], repeats)
-        out["simulator_s"] = t_sim
-    return out
-
-
-def _median_time(f, arg, repeats: int) -> float:
-    import jax
-
-    jax.block_until_ready(f(arg))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(arg))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    # (program, arguments, updates per call, calls per round): each timed piece lasts >= ~0.3 s.
+    programs = {"h0": (updates0, (rs0,), n, 1), "ce": (updates, (rs,), n, 1),
+                "simulator": (simulator(False), (snapshots, jax.random.PRNGKey(2)), 1, 10),
+                "simulator_policy": (simulator(True), (snapshots, jax.random.PRNGKey(2)), 1, 10)}
+    for f, args, _, _ in programs.values():
+        jax.block_until_ready(f(*args))
+    times = {k: [] for k in programs}
+    for _ in range(rounds):
+        for k, (f, args, per, calls) in programs.items():
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                jax.block_until_ready(f(*args))
+            times[k].append((time.perf_counter() - t0) / (per * calls))
+    over_raw = [c / (h + s) for c, h, s in zip(times["ce"], times["h0"], times["simulator"])]
+    over_policy = [c / (h + s) for c, h, s in zip(times["ce"], times["h0"], times["simulator_policy"])]
+    return dict(rounds=rounds, times_s=times, median_s={k: statistics.median(v) for k, v in times.items()},
+                ce_over_raw=statistics.median(over_raw), ce_over_raw_with_policy=statistics.median(over_policy))
 
 
 def machine() -> dict:
@@ -179,7 +213,7 @@ def speed(args) -> dict:
     med = lambda key, f: statistics.median(f(x) for x in rows[key])  # noqa: E731
     ours_sps = med("ours", lambda x: x["steps_per_s"])
     brax_sps = med("brax", lambda x: x["transitions_per_s_median"])
-    costs0, costs5 = per_update_costs(base), per_update_costs(ce5)
+    costs = expansion_costs(base, ce5)
     seeds = {}
     for s in (1, 9):
         cfg = Config(env, agent="sac", budget="paper", seeds=s, total_steps=min(T, 3000), num_evals=3, eval_envs=1)
@@ -191,9 +225,13 @@ def speed(args) -> dict:
         ours_steps_per_s=ours_sps, brax_steps_per_s=brax_sps, ratio_vs_brax=ours_sps / brax_sps,
         ce5_over_h0=ours_sps / med("ce5", lambda x: x["steps_per_s"]),
         rt5_over_h0=ours_sps / med("rt5", lambda x: x["steps_per_s"]),
-        update_s=dict(h0=costs0["update_s"], ce5=costs5["update_s"]),
-        ce5_raw_s=costs0["update_s"] + costs5["simulator_s"],
-        ce5_over_raw=costs5["update_s"] / (costs0["update_s"] + costs5["simulator_s"]),
+        ours_train_steps_per_s=med("ours", lambda x: x["train_steps_per_s"]),
+        ratio_vs_brax_like_for_like=med("ours", lambda x: x["train_steps_per_s"]) / brax_sps,
+        ratio_vs_brax_per_repeat=[o["steps_per_s"] / b["transitions_per_s_median"]
+                                  for o, b in zip(rows["ours"], rows["brax"])],
+        ratio_vs_brax_like_for_like_per_repeat=[o["train_steps_per_s"] / b["transitions_per_s_median"]
+                                                for o, b in zip(rows["ours"], rows["brax"])],
+        ce5_costs=costs, ce5_over_raw=costs["ce_over_raw"],
         seeds={s: dict(compile_s=v["compile_s"], run_s=v["run_s"]) for s, v in seeds.items()},
     )
     return result
@@ -243,15 +281,30 @@ def merged(mode: str, result: dict) -> dict:
 def markdown(mode: str, r: dict) -> str:
     if mode == "speed":
         m, s = r["machine"], r["settings"]
+        c = r["ce5_costs"]
+        t = c["median_s"]
         head = f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}.\n\n"
         lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
                  f"transition, medians of {s['repeats']} interleaved repeats.\n",
                  "| quantity | value | goal |", "|---|---|---|",
-                 f"| ours SAC H=0, transitions/s | {r['ours_steps_per_s']:.0f} | |",
-                 f"| brax SAC, transitions/s (compile excluded) | {r['brax_steps_per_s']:.0f} | |",
-                 f"| ratio ours / brax | {r['ratio_vs_brax']:.2f} | >= 1.0 |",
+                 f"| ours SAC H=0, transitions/s, whole run (warm-up and evaluations included) "
+                 f"| {r['ours_steps_per_s']:.0f} | |",
+                 f"| ours SAC H=0, transitions/s as brax counts them (median interval, evaluations and "
+                 f"warm-up excluded) | {r['ours_train_steps_per_s']:.0f} | |",
+                 f"| brax SAC, transitions/s (its `training/sps`: median epoch, compile, evaluations and "
+                 f"warm-up excluded) | {r['brax_steps_per_s']:.0f} | |",
+                 f"| ratio ours / brax, like for like; per repeat "
+                 f"{', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_like_for_like_per_repeat'])} "
+                 f"| {r['ratio_vs_brax_like_for_like']:.2f} | >= 1.0 |",
+                 f"| ratio ours (whole run) / brax; per repeat "
+                 f"{', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_per_repeat'])} | {r['ratio_vs_brax']:.2f} | |",
                  f"| CE-oracle H=5 cost over H=0 (run time) | {r['ce5_over_h0']:.2f}x | |",
-                 f"| CE-oracle H=5 update over raw cost (simulator steps + H=0 update) | {r['ce5_over_raw']:.2f}x | <= 1.3x |",
+                 f"| CE-oracle H=5 update over raw cost (simulator steps + H=0 update), median of "
+                 f"{c['rounds']} interleaved rounds | {r['ce5_over_raw']:.2f}x | <= 1.3x |",
+                 f"| the same, the raw simulator steps taking the policy's actions | "
+                 f"{c['ce_over_raw_with_policy']:.2f}x | |",
+                 f"| per update, ms: H=0 {1e3 * t['h0']:.1f}, CE-oracle H=5 {1e3 * t['ce']:.1f}; its simulator "
+                 f"steps {1e3 * t['simulator']:.1f}, with the policy's actions {1e3 * t['simulator_policy']:.1f} | | |",
                  f"| Retrace H=5 cost over H=0 (run time) | {r['rt5_over_h0']:.2f}x | <= 1.15x |"]
         for s_, v in r["seeds"].items():
             lines.append(f"| {s_} seed(s) in one program: compile / run s | {v['compile_s']:.1f} / {v['run_s']:.1f} | |")
