@@ -179,21 +179,17 @@ def expansion_costs(base, ce, rounds: int = 7, n: int = 50) -> dict:
 def machine() -> dict:
     import jax
 
-    return dict(platform=platform.platform(), cpu=_cpu(), cores=os.cpu_count(), device=str(jax.devices()[0]),
-                load_before=os.getloadavg()[0])
+    from dimreturn.provenance import cpu_model, git_state
 
-
-def _cpu() -> str:
-    try:
-        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor()
+    return dict(platform=platform.platform(), cpu=cpu_model(), cores=os.cpu_count(), device=str(jax.devices()[0]),
+                load_before=os.getloadavg()[0], jax=jax.__version__, code=git_state())
 
 
 # ----- the two modes ------------------------------------------------------------------------
 def speed(args) -> dict:
     from dimreturn.config import Config
 
+    where = machine()  # before anything runs: its load average is the machine's, not ours
     env, T = "inverted_pendulum", args.transitions
     common = dict(budget="paper", seeds=1, total_steps=T, num_evals=5, eval_envs=1)
     base = Config(env, agent="sac", **common)
@@ -201,18 +197,24 @@ def speed(args) -> dict:
     rt5 = Config(env, agent="sac", expansion="retrace", horizon=5, **common)
     programs = {"ours": Compiled(base), "ce5": Compiled(ce5), "rt5": Compiled(rt5)}
     rows: dict[str, list] = {"ours": [], "brax": [], "ce5": [], "rt5": []}
-    for r in range(args.repeats):  # interleaved, so slow spells hit both sides alike
+    # Interleaved, so slow spells hit both sides alike; each (ours, brax) pair runs back to back
+    # and gives one ratio. The expansion runs (minutes each) take part in the first repeats only.
+    for r in range(max(args.repeats, args.expansion_repeats)):
         print(f"repeat {r}", flush=True)
-        rows["ours"].append(programs["ours"]())
-        rows["brax"].append(brax_sac(args.peer_python, env, T, r, action_repeat=base.action_repeat,
-                                     gamma=base.gamma, min_replay=base.min_replay, num_evals=5, eval_envs=1))
-        rows["ce5"].append(programs["ce5"]())
-        rows["rt5"].append(programs["rt5"]())
+        if r < args.repeats:
+            rows["ours"].append(programs["ours"]())
+            rows["brax"].append(brax_sac(args.peer_python, env, T, r, action_repeat=base.action_repeat,
+                                         gamma=base.gamma, min_replay=base.min_replay, num_evals=5, eval_envs=1))
+        if r < args.expansion_repeats:
+            rows["ce5"].append(programs["ce5"]())
+            rows["rt5"].append(programs["rt5"]())
         print({k: round(v[-1].get("steps_per_s", v[-1].get("transitions_per_s_median", 0)), 1) for k, v in rows.items()},
               flush=True)
     med = lambda key, f: statistics.median(f(x) for x in rows[key])  # noqa: E731
     ours_sps = med("ours", lambda x: x["steps_per_s"])
     brax_sps = med("brax", lambda x: x["transitions_per_s_median"])
+    whole = [o["steps_per_s"] / b["transitions_per_s_median"] for o, b in zip(rows["ours"], rows["brax"])]
+    like = [o["train_steps_per_s"] / b["transitions_per_s_median"] for o, b in zip(rows["ours"], rows["brax"])]
     costs = expansion_costs(base, ce5)
     seeds = {}
     for s in (1, 9):
@@ -220,17 +222,15 @@ def speed(args) -> dict:
         seeds[s] = ours(cfg)
     result = dict(
         settings=dict(env=env, transitions=T, num_envs=1, batch=256, action_repeat=base.action_repeat,
-                      updates_per_transition=1, repeats=args.repeats),
-        machine=machine(), raw=rows,
+                      updates_per_transition=1, repeats=args.repeats, expansion_repeats=args.expansion_repeats),
+        machine=where, raw=rows,
         ours_steps_per_s=ours_sps, brax_steps_per_s=brax_sps, ratio_vs_brax=ours_sps / brax_sps,
         ce5_over_h0=ours_sps / med("ce5", lambda x: x["steps_per_s"]),
         rt5_over_h0=ours_sps / med("rt5", lambda x: x["steps_per_s"]),
         ours_train_steps_per_s=med("ours", lambda x: x["train_steps_per_s"]),
-        ratio_vs_brax_like_for_like=med("ours", lambda x: x["train_steps_per_s"]) / brax_sps,
-        ratio_vs_brax_per_repeat=[o["steps_per_s"] / b["transitions_per_s_median"]
-                                  for o, b in zip(rows["ours"], rows["brax"])],
-        ratio_vs_brax_like_for_like_per_repeat=[o["train_steps_per_s"] / b["transitions_per_s_median"]
-                                                for o, b in zip(rows["ours"], rows["brax"])],
+        ratio_vs_brax_per_repeat=whole, ratio_vs_brax_like_for_like_per_repeat=like,
+        ratio_vs_brax_median_of_repeats=statistics.median(whole),
+        ratio_vs_brax_like_for_like=statistics.median(like),
         ce5_costs=costs, ce5_over_raw=costs["ce_over_raw"],
         seeds={s: dict(compile_s=v["compile_s"], run_s=v["run_s"]) for s, v in seeds.items()},
     )
@@ -278,14 +278,24 @@ def merged(mode: str, result: dict) -> dict:
     return dict(learning={**envs, **result["learning"]})
 
 
+def _code(m: dict) -> str:
+    """``, code <commit>`` of a stored machine record (runs before 2026-12-17 did not store it)."""
+    git = m.get("code") or {}
+    if not git.get("commit"):
+        return ""
+    return f", code {git['commit'][:7]}{' with uncommitted changes' if git.get('dirty') else ''}"
+
+
 def markdown(mode: str, r: dict) -> str:
     if mode == "speed":
         m, s = r["machine"], r["settings"]
         c = r["ce5_costs"]
         t = c["median_s"]
-        head = f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}.\n\n"
+        head = (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
+                f"{_code(m)}.\n\n")
         lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
-                 f"transition, medians of {s['repeats']} interleaved repeats.\n",
+                 f"transition; {s['repeats']} (ours, brax) pairs run back to back, each giving one ratio, and "
+                 f"{s.get('expansion_repeats', s['repeats'])} whole expansion runs, interleaved with them; medians.\n",
                  "| quantity | value | goal |", "|---|---|---|",
                  f"| ours SAC H=0, transitions/s, whole run (warm-up and evaluations included) "
                  f"| {r['ours_steps_per_s']:.0f} | |",
@@ -293,11 +303,12 @@ def markdown(mode: str, r: dict) -> str:
                  f"warm-up excluded) | {r['ours_train_steps_per_s']:.0f} | |",
                  f"| brax SAC, transitions/s (its `training/sps`: median epoch, compile, evaluations and "
                  f"warm-up excluded) | {r['brax_steps_per_s']:.0f} | |",
-                 f"| ratio ours / brax, like for like; per repeat "
-                 f"{', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_like_for_like_per_repeat'])} "
+                 f"| ratio ours / brax, like for like: median of the pairs' ratios "
+                 f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_like_for_like_per_repeat'])}) "
                  f"| {r['ratio_vs_brax_like_for_like']:.2f} | >= 1.0 |",
-                 f"| ratio ours (whole run) / brax; per repeat "
-                 f"{', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_per_repeat'])} | {r['ratio_vs_brax']:.2f} | |",
+                 f"| ratio ours (whole run) / brax: median of the pairs' ratios "
+                 f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_per_repeat'])}) "
+                 f"| {r['ratio_vs_brax_median_of_repeats']:.2f} | |",
                  f"| CE-oracle H=5 cost over H=0 (run time) | {r['ce5_over_h0']:.2f}x | |",
                  f"| CE-oracle H=5 update over raw cost (simulator steps + H=0 update), median of "
                  f"{c['rounds']} interleaved rounds | {r['ce5_over_raw']:.2f}x | <= 1.3x |",
@@ -320,7 +331,7 @@ def markdown(mode: str, r: dict) -> str:
         m = v["machine"]
         runs.append(f"- {env}: `{v.get('command', 'python benchmarks/sac.py learning')}`"
                     f"{', ' + v['date'] if 'date' in v else ''}; {m['cpu']} ({m['cores']} cores), {m['device']}, "
-                    f"load before {m['load_before']:.1f}; CE with {v.get('particles', 1)} particle(s) per target.")
+                    f"load before {m['load_before']:.1f}{_code(m)}; CE with {v.get('particles', 1)} particle(s) per target.")
     return ("\n".join(lines) + "\n\nFinal IQM eval return over seeds (maximum 1000 for both envs).\n\n"
             + "\n".join(runs) + "\n")
 
@@ -330,7 +341,8 @@ def main(argv=None) -> int:
     p.add_argument("mode", choices=("speed", "learning"))
     p.add_argument("--peer-python", default="/work/peers/brax-sac/bin/python")
     p.add_argument("--transitions", type=int, default=4000)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=7, help="speed: (ours, brax) pairs")
+    p.add_argument("--expansion-repeats", type=int, default=3, help="speed: whole CE-oracle and Retrace H=5 runs")
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--envs", nargs="*")
     args = p.parse_args(argv)
