@@ -15,6 +15,9 @@ from pathlib import Path
 #: XLA compiler options without the backend's optimisation passes: for programs whose compile
 #: time matters more than their run time (smoke runs, one-off helpers).
 UNOPTIMIZED = {"xla_backend_optimization_level": 0}
+#: The first optimisation level: for smoke programs that must still run fast (back-propagation
+#: through the simulator), at less compile time than the default level.
+LIGHTLY_OPTIMIZED = {"xla_backend_optimization_level": 1}
 
 #: Environment variable naming the cache directory; "off" disables the cache.
 CACHE_ENV = "DIMRETURN_JAX_CACHE"

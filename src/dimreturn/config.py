@@ -386,14 +386,16 @@ class Config:
         """XLA options for compiling this config's run: none, or at a budget without
         ``xla_optimization`` (smoke) the backend's optimisation passes off — except for actor
         expansion through the oracle, whose back-propagation through the simulator runs 4-5x
-        slower unoptimised, more than the compile saves (smoke SAC-AE-oracle H=3 on
-        InvertedPendulum, 2 particles: compile 62 s + run 57 s unoptimised, 79 + 12 s optimised;
-        SAC-CE-ensemble: 45 + 11 s unoptimised, 67 + 5 s optimised)."""
-        from dimreturn.compile_cache import UNOPTIMIZED
+        slower unoptimised, more than the compile saves; it gets the first optimisation level,
+        as fast to run as the default and faster to compile (smoke SAC-AE-oracle H=3 on
+        InvertedPendulum, one particle: compile 51 s + run 30 s unoptimised, 60 + 6.3 s at level 1,
+        70 + 6.5 s at the default; SAC-CE-ensemble: 45 + 11 s unoptimised, 67 + 5 s optimised)."""
+        from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED
 
+        if BUDGETS[self.budget].xla_optimization:
+            return {}
         backprop_through_simulator = self.expansion == "actor" and self.model == "oracle"
-        optimise = BUDGETS[self.budget].xla_optimization or backprop_through_simulator
-        return {} if optimise else dict(UNOPTIMIZED)
+        return dict(LIGHTLY_OPTIMIZED if backprop_through_simulator else UNOPTIMIZED)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Config":

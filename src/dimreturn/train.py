@@ -106,6 +106,17 @@ class Train:
         self.schedule = schedule(config)
         self.capacity = max(1, config.max_replay // config.num_envs)
 
+    @property
+    def agent(self):
+        return self._agent
+
+    @agent.setter
+    def agent(self, agent) -> None:
+        # Its update jitted, so that the trace is cached: the metric template and the update loop
+        # share one trace of the update (XLA inlines the call). Set anew when the agent is replaced.
+        self._agent = agent
+        self._agent_update = jax.jit(agent.update)
+
     # ----- pieces of one seed ---------------------------------------------------------------
     def _row(self, state: EnvState, action, extras, nxt: EnvState) -> dict:
         row = dict(obs=state.obs, action=action, reward=nxt.reward, next_obs=nxt.obs,
@@ -181,7 +192,7 @@ class Train:
         transition (side by side, 7 interleaved rounds: it read every parameter and optimiser
         moment again and kept XLA from fusing the freeze below into the optimiser's update).
         """
-        new, metrics = self.agent.update(rs.agent, rs.norm, rs.replay, key, rs.step)
+        new, metrics = self._agent_update(rs.agent, rs.norm, rs.replay, key, rs.step)
         loss_ok = all_finite([v for k, v in metrics.items() if k.endswith("_loss")])
         grad_ok = all_finite([v for k, v in metrics.items() if "_grad_" in k])
         reason = jnp.where(~loss_ok, 1, jnp.where(~grad_ok, 2, 0))
@@ -268,7 +279,7 @@ class Train:
         return rs, metrics
 
     def _metric_template(self, rs: RunnerState) -> dict:
-        _, metrics = jax.eval_shape(lambda r: self.agent.update(r.agent, r.norm, r.replay, r.key, r.step), rs)
+        _, metrics = jax.eval_shape(self._agent_update, rs.agent, rs.norm, rs.replay, rs.key, rs.step)
         return {k: jnp.zeros(v.shape, v.dtype) for k, v in metrics.items()}
 
     # ----- the whole run ---------------------------------------------------------------------
@@ -305,9 +316,9 @@ class Train:
         """
         if compiler_options is None:
             compiler_options = self.config.compiler_options
-        start = jax.jit(self.start).lower(keys).compile(compiler_options)
-        shapes = jax.eval_shape(self.start, keys)
-        advance = jax.jit(self.advance, donate_argnums=0).lower(shapes).compile(compiler_options)
+        traced = jax.jit(self.start).trace(keys)
+        start = traced.lower().compile(compiler_options)
+        advance = jax.jit(self.advance, donate_argnums=0).trace(traced.out_info).lower().compile(compiler_options)
         return start, advance
 
     def run(self, seed_offset: int = 0, progress: bool = True) -> RunResult:

@@ -190,6 +190,12 @@ class SimulatorEnv(Env):
         raise NotImplementedError
 
     def _build_layout(self) -> None:
+        # The simulator's functions, jitted once per env: JAX caches a jitted function's trace by
+        # its argument types, so a training program traces the physics once however many places
+        # use it (the layout below, collection, resets, model rollouts, evaluation). Tracing is
+        # most of a smoke run's compile time. XLA inlines the calls: the compiled program is the same.
+        for name in ("_reset_sim", "_sub_step", "_observe"):
+            setattr(self, name, jax.jit(getattr(self, name)))
         key = jax.random.PRNGKey(0)
         action = jnp.zeros((), jnp.int32) if self.discrete else jnp.zeros((self.action_size,), jnp.float32)
 
