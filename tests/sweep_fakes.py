@@ -69,7 +69,9 @@ class FakeRun:
         tag = f"{config.key}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
         (folder / f"{tag}.start").touch()
         if self.block_at is not None and len(list(folder.glob("*.start"))) == self.block_at:
-            (folder / "blocked").write_text(str(os.getpid()))
+            # Written whole, then renamed: a test that sees the marker reads the pid, never an empty file.
+            (folder / f"blocked.{tag}").write_text(str(os.getpid()))
+            os.replace(folder / f"blocked.{tag}", folder / "blocked")
             while True:  # until the test kills this process
                 time.sleep(3600)
         if config.horizon in self.die_horizons:
