@@ -283,12 +283,16 @@ def test_a_preempted_task_is_requeued_and_completes(tmp_path, monkeypatch):
     task = functools.partial(sweep_module.run_and_store, results=str(tmp_path / "results"),
                              run_fn=FakeRun(str(tmp_path / "m"), block_at=1), compilation_cache=False)
     job = executor.submit(sweep_module.ClusterTask(task), config)
-    deadline = time.monotonic() + 60
-    while not (tmp_path / "m" / "blocked").exists():
-        assert time.monotonic() < deadline and not job.done(), job.stderr()
-        time.sleep(0.05)
-    os.kill(int((tmp_path / "m" / "blocked").read_text()), signal.SIGUSR2)
-    outcome = job.result()
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "m" / "blocked").exists():
+            assert time.monotonic() < deadline and not job.done(), job.stderr()
+            time.sleep(0.05)
+        os.kill(int((tmp_path / "m" / "blocked").read_text()), signal.SIGUSR2)
+        outcome = job.result()
+    finally:  # a failing assertion must not leave the task's process running
+        if not job.done():
+            job.cancel(check=False)
     assert outcome.status == "done" and outcome.key == config.key
     assert counts(tmp_path / "m", "start")[config.key] == 2 and counts(tmp_path / "m", "end")[config.key] == 1
     assert Store(tmp_path / "results").has(config)
