@@ -48,6 +48,76 @@ def brax_sac(peer_python: str, env: str, transitions: int, seed: int, *, action_
     return json.loads(lines[-1][len("RESULT "):])
 
 
+def taking_turns(peer_python: str, rounds: int, per_round: int = 700) -> dict:
+    """Ours and brax's trainer taking turns on InvertedPendulum at the paper's settings, one log
+    interval of ours against one epoch of brax's, ``per_round`` transitions each, alternating
+    which goes first: a slow spell of this shared machine hits both sides of a round alike, and
+    both replays hold the same number of transitions in every round. Ours is timed as brax
+    counts its epochs: the interval minus its evaluation (timed right after, on the interval's
+    final state); brax's epoch seconds are its own (``training/sps``). Round 0 holds brax's
+    compile and warm-up and is left out; the ratio is the median over the other rounds of
+    brax's seconds over ours (> 1: ours is faster)."""
+    import jax
+    import jax.numpy as jnp
+
+    from dimreturn.config import Config
+
+    probe = Config("inverted_pendulum", agent="sac", budget="paper")
+    T = probe.min_replay + rounds * per_round
+    config = Config("inverted_pendulum", agent="sac", budget="paper", seeds=1, total_steps=T, num_evals=rounds,
+                    eval_envs=1)
+    ours_prog = Compiled(config)
+    assert ours_prog.train.schedule.steps_per_interval == per_round
+    cmd = [peer_python, str(PEER), "--turns", "--env", "inverted_pendulum", "--transitions", str(T),
+           "--action-repeat", str(config.action_repeat), "--discounting", str(config.gamma),
+           "--min-replay-size", str(config.min_replay), "--batch-size", str(config.batch_size),
+           "--num-envs", "1", "--num-evals", str(rounds + 1), "--num-eval-envs", "1", "--seed", "0"]
+    brax = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "JAX_PLATFORMS": "cpu"})
+
+    def brax_line(prefix: str) -> str:
+        for line in brax.stdout:
+            if line.startswith(prefix):
+                return line[len(prefix):]
+        raise RuntimeError(f"brax's trainer ended before printing {prefix!r} (exit {brax.wait()})")
+
+    def brax_turn() -> float:
+        brax.stdin.write("go\n")
+        brax.stdin.flush()
+        return float(brax_line("TURN "))
+
+    rs = jax.block_until_ready(ours_prog.start(jax.vmap(jax.random.PRNGKey)(jnp.arange(1))))
+
+    def ours_turn() -> float:
+        nonlocal rs
+        t0 = time.perf_counter()
+        rs, _ = jax.block_until_ready(ours_prog.advance(rs))
+        t1 = time.perf_counter()
+        jax.block_until_ready(ours_prog.evaluate(rs))
+        return (t1 - t0) - (time.perf_counter() - t1)
+
+    try:
+        brax_line("TURN ")  # brax is initialised and has made its first evaluation
+        ours_s, brax_s = [], []
+        for r in range(rounds):
+            if r % 2 == 0:
+                brax_s.append(brax_turn())
+                ours_s.append(ours_turn())
+            else:
+                ours_s.append(ours_turn())
+                brax_s.append(brax_turn())
+            print(f"round {r}: ours {1e3 * ours_s[-1] / per_round:.2f}, brax {1e3 * brax_s[-1] / per_round:.2f} "
+                  f"ms per transition", flush=True)
+        peer = json.loads(brax_line("RESULT "))
+    finally:
+        brax.stdin.close()
+        brax.wait()
+    ratios = [b / o for o, b in zip(ours_s[1:], brax_s[1:])]
+    return dict(rounds=rounds, transitions_per_round=per_round, ours_s=ours_s, brax_s=brax_s, ratios=ratios,
+                ratio=statistics.median(ratios), ours_per_s=per_round / statistics.median(ours_s[1:]),
+                brax_per_s=per_round / statistics.median(brax_s[1:]), brax_jax=peer["jax_version"])
+
+
 # ----- ours -----------------------------------------------------------------------------------
 class Compiled:
     """One config's program, compiled once; each call runs the whole schedule from new keys.
@@ -190,6 +260,7 @@ def speed(args) -> dict:
     from dimreturn.config import Config
 
     where = machine()  # before anything runs: its load average is the machine's, not ours
+    turns = taking_turns(args.peer_python, args.rounds)
     env, T = "inverted_pendulum", args.transitions
     common = dict(budget="paper", seeds=1, total_steps=T, num_evals=5, eval_envs=1)
     base = Config(env, agent="sac", **common)
@@ -223,7 +294,7 @@ def speed(args) -> dict:
     result = dict(
         settings=dict(env=env, transitions=T, num_envs=1, batch=256, action_repeat=base.action_repeat,
                       updates_per_transition=1, repeats=args.repeats, expansion_repeats=args.expansion_repeats),
-        machine=where, raw=rows,
+        machine=where, raw=rows, turns=turns,
         ours_steps_per_s=ours_sps, brax_steps_per_s=brax_sps, ratio_vs_brax=ours_sps / brax_sps,
         ce5_over_h0=ours_sps / med("ce5", lambda x: x["steps_per_s"]),
         rt5_over_h0=ours_sps / med("rt5", lambda x: x["steps_per_s"]),
@@ -291,11 +362,16 @@ def markdown(mode: str, r: dict) -> str:
         m, s = r["machine"], r["settings"]
         c = r["ce5_costs"]
         t = c["median_s"]
+        tt = r["turns"]
         head = (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
                 f"{_code(m)}.\n\n")
-        lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
-                 f"transition; {s['repeats']} (ours, brax) pairs run back to back, each giving one ratio, and "
-                 f"{s.get('expansion_repeats', s['repeats'])} whole expansion runs, interleaved with them; medians.\n",
+        lines = [head, f"InvertedPendulum, 1 env, batch 256, one update per transition. Taking turns: one "
+                 f"process each, one log interval of ours (its evaluation timed apart and taken out) and one "
+                 f"epoch of brax's trainer in turn, which goes first alternating, {tt['rounds']} rounds of "
+                 f"{tt['transitions_per_round']} transitions (the first, with brax's compile, left out). Whole "
+                 f"runs: {s['transitions']} transitions; {s['repeats']} (ours, brax) pairs run back to back, "
+                 f"each giving one ratio, and {s.get('expansion_repeats', s['repeats'])} whole expansion runs, "
+                 f"interleaved with them; medians.\n",
                  "| quantity | value | goal |", "|---|---|---|",
                  f"| ours SAC H=0, transitions/s, whole run (warm-up and evaluations included) "
                  f"| {r['ours_steps_per_s']:.0f} | |",
@@ -303,9 +379,13 @@ def markdown(mode: str, r: dict) -> str:
                  f"warm-up excluded) | {r['ours_train_steps_per_s']:.0f} | |",
                  f"| brax SAC, transitions/s (its `training/sps`: median epoch, compile, evaluations and "
                  f"warm-up excluded) | {r['brax_steps_per_s']:.0f} | |",
-                 f"| ratio ours / brax, like for like: median of the pairs' ratios "
+                 f"| ours / brax taking turns, like for like: median over {len(tt['ratios'])} rounds of brax's "
+                 f"epoch seconds over ours for the same {tt['transitions_per_round']} transitions (rounds "
+                 f"{min(tt['ratios']):.2f} to {max(tt['ratios']):.2f}; ours {tt['ours_per_s']:.0f}, brax "
+                 f"{tt['brax_per_s']:.0f} transitions/s, median rounds) | **{tt['ratio']:.2f}** | >= 1.0 |",
+                 f"| ratio ours / brax, like for like: median of the whole-run pairs' ratios "
                  f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_like_for_like_per_repeat'])}) "
-                 f"| {r['ratio_vs_brax_like_for_like']:.2f} | >= 1.0 |",
+                 f"| {r['ratio_vs_brax_like_for_like']:.2f} | |",
                  f"| ratio ours (whole run) / brax: median of the pairs' ratios "
                  f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_per_repeat'])}) "
                  f"| {r['ratio_vs_brax_median_of_repeats']:.2f} | |",
@@ -341,7 +421,8 @@ def main(argv=None) -> int:
     p.add_argument("mode", choices=("speed", "learning"))
     p.add_argument("--peer-python", default="/work/peers/brax-sac/bin/python")
     p.add_argument("--transitions", type=int, default=4000)
-    p.add_argument("--repeats", type=int, default=7, help="speed: (ours, brax) pairs")
+    p.add_argument("--repeats", type=int, default=7, help="speed: (ours, brax) whole-run pairs")
+    p.add_argument("--rounds", type=int, default=21, help="speed: rounds of ours and brax taking turns")
     p.add_argument("--expansion-repeats", type=int, default=3, help="speed: whole CE-oracle and Retrace H=5 runs")
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--envs", nargs="*")

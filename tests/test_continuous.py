@@ -138,25 +138,30 @@ def test_divergence_terminates_only_that_seed():
     assert np.isfinite(m[m.seed == 1].critic_loss).all()
 
 
-def test_a_non_finite_gradient_freezes_that_seed_at_its_last_finite_update():
-    """The NaN update is never applied: seed 0 keeps the parameters of its last finite update
-    through the following intervals, while seed 1 trains on."""
+@pytest.mark.parametrize("at", [40, 48])  # inside and at the end of the first log interval
+def test_a_diverged_seed_gets_back_the_agent_it_had_at_the_start_of_that_interval(at):
+    """The poisoned (NaN) updates are undone at the end of the log interval they begin in:
+    seed 0 has the finite agent of that interval's start at every interval's end after it,
+    while seed 1 trains on."""
     cfg = Config("inverted_pendulum", agent="sac", budget="smoke", num_evals=4, total_steps=32 + 64)
     tr = Train(cfg, env=LinearEnv())
-    at = 48  # the end of the first log interval (warm-up 32, intervals of 16)
+    # Warm-up 32 transitions, then intervals of 16: the first interval's updates are at 33..48.
     tr.agent = PoisonedAgent(tr.agent, at, metric="actor_grad_std")
     keys = tr.keys()
     start, advance = tr.compile(keys)
     rs = start(keys)
-    policies = []
+    before = jax.tree_util.tree_map(np.asarray, rs.agent.params)
+    after = []
     for _ in range(tr.schedule.num_intervals):
         rs, _ = advance(rs)
-        policies.append(jax.tree_util.tree_map(np.asarray, rs.agent.params.policy))
+        after.append(jax.tree_util.tree_map(np.asarray, rs.agent.params))
     assert int(rs.reason[0]) == 2 and int(rs.terminated_at[0]) == at and int(rs.reason[1]) == 0
-    for a, b, c in zip(*(jax.tree_util.tree_leaves(p) for p in (policies[0], policies[1], policies[-1]))):
-        assert np.isfinite(a[0]).all()
-        np.testing.assert_array_equal(a[0], c[0])  # frozen from the first poisoned update on
-        assert not np.array_equal(a[1], b[1])  # the other seed still learns
+    leaves = [jax.tree_util.tree_leaves(p) for p in (before, after[0], after[-1])]
+    assert len(leaves[0]) == len(leaves[1]) > 0
+    for b, a, c in zip(*leaves):
+        for x in (a, c):  # the diverged seed: the agent of the first interval's start
+            np.testing.assert_array_equal(x[0], b[0])
+        assert not np.array_equal(a[1], b[1])  # the other seed learns
     fate = {s.seed: s for s in tr.execute((start, advance), keys)[1].seeds}
     assert fate[0].status == "diverged" and fate[0].reason == "non-finite gradient" and fate[0].terminated_at == at
     assert fate[1].status == "ok"
@@ -177,3 +182,18 @@ def test_the_gradient_std_flags_an_update_before_a_parameter_can_overflow():
     assert stats(1e20) == {"mean": True, "abs_mean": True, "std": False}
     assert stats(jnp.inf) == {"mean": False, "abs_mean": False, "std": False}
     assert stats(jnp.nan) == {"mean": False, "abs_mean": False, "std": False}
+
+
+def test_the_gradient_statistics_are_those_of_all_parameters_as_one_vector():
+    """``grad_stats`` sums leaf by leaf; the numbers are numpy's over the concatenated gradient
+    (in float64), for leaves of different shapes, sizes and offsets."""
+    from dimreturn.train_utils import grad_stats
+
+    k = jax.random.split(jax.random.PRNGKey(3), 3)
+    grads = {"w": 0.01 * jax.random.normal(k[0], (64, 32)) + 0.003, "b": jax.random.normal(k[1], (32,)) - 0.5,
+             "head": {"w": 2.0 * jax.random.normal(k[2], (5, 7))}}
+    flat = np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree_util.tree_leaves(grads)])
+    stats = grad_stats(grads)
+    assert float(stats["mean"]) == pytest.approx(flat.mean(), rel=1e-5)
+    assert float(stats["abs_mean"]) == pytest.approx(np.abs(flat).mean(), rel=1e-5)
+    assert float(stats["std"]) == pytest.approx(flat.std(), rel=1e-5)

@@ -51,6 +51,11 @@ XLA compile of the training epoch; ``train_seconds_excl_compile`` sums epochs 2.
 extrapolates to the whole run at their rate, ``compile_seconds_est`` is epoch 1 minus a steady
 epoch. Use ``num_evals >= 3`` to get that split.
 
+``--turns`` lets another process take turns with brax's epochs (``benchmarks/sac.py speed`` runs
+ours between them): the runner prints ``TURN <seconds>`` after the initial evaluation (0) and
+after each epoch (that epoch's seconds, as ``training/sps`` counts them), then waits for a line on
+stdin before the next epoch; nothing of brax's own timing changes (the wait is outside its epochs).
+
 Custom env hook: ``--env-module path/to/file.py:ClassName`` (or ``pkg.module:ClassName``) loads a
 ``brax.envs.base.PipelineEnv`` subclass, instantiated as ``ClassName(backend=..., **env_kwargs)``
 (``--env-kwargs '{"...": ...}'``); falls back to ``ClassName(**env_kwargs)`` if it takes no
@@ -129,6 +134,9 @@ def parse_args(argv=None):
     p.add_argument("--tau", type=float, default=0.005)
     p.add_argument("--deterministic-eval", action="store_true",
                    help="evaluate the mean action (brax default: stochastic)")
+    p.add_argument("--turns", action="store_true",
+                   help="take turns with another process: before each epoch print 'TURN <seconds of the "
+                        "epoch before>' (0 before the first) and wait for a line on stdin")
     args = p.parse_args(argv)
     if args.num_timesteps is None:
         args.num_timesteps = (args.transitions if args.transitions is not None else 10_000) \
@@ -162,6 +170,11 @@ def main(argv=None):
         records.append(rec)
         print(f"# step {rec['step']} eval_return {rec['eval_return']:.2f} "
               f"sps {rec.get('epoch_sps', float('nan')):.1f}", file=sys.stderr, flush=True)
+        if args.turns:  # the epoch's seconds as brax counts them (0 before the first), then wait
+            seconds = per_epoch * ne * ar / rec["epoch_sps"] if "epoch_sps" in rec else 0.0
+            print(f"TURN {seconds!r}", flush=True)
+            if len(records) <= epochs:  # no wait after the last epoch
+                sys.stdin.readline()
 
     load_start = os.getloadavg()[0]
     t0 = time.perf_counter()

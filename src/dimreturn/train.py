@@ -8,9 +8,9 @@ seed diverged), never per step.
 
 Per interval and seed: ``steps_per_interval`` vectorised env steps, each followed by
 ``num_envs * updates_per_step`` gradient updates (one per collected transition), then an
-evaluation. A seed whose loss or gradient becomes non-finite is frozen from that update on
-(its parameters stay those of its last finite update) and recorded as terminated at that step;
-the other seeds run on.
+evaluation. A seed whose loss or gradient becomes non-finite is recorded as terminated at that
+step, and at the end of that log interval its agent is put back to where it stood at the
+interval's start, where it stays (:meth:`Train.interval`); the other seeds run on.
 """
 
 from __future__ import annotations
@@ -181,7 +181,7 @@ class Train:
         return rs
 
     def _update(self, rs: RunnerState, key: jax.Array):
-        """One gradient update with divergence detection: a non-finite seed is frozen.
+        """One gradient update with divergence detection: a non-finite seed is recorded.
 
         Detection reads the losses and the gradient statistics (mean, mean |g| and std over all
         parameters of each network), scalars the update computes anyway. That covers the
@@ -189,8 +189,13 @@ class Train:
         finite when the gradient is — and the gradient's std overflows to inf (|g| > ~1e19)
         long before an Adam step could overflow a parameter; the temperature's gradient is its
         loss. Checking every leaf of the new state instead cost ~9% of a one-seed CPU SAC
-        transition (side by side, 7 interleaved rounds: it read every parameter and optimiser
-        moment again and kept XLA from fusing the freeze below into the optimiser's update).
+        transition (side by side, 7 interleaved rounds).
+
+        The update is applied whatever it holds: a diverged seed is put back once per interval
+        (:meth:`interval`), not frozen here. Choosing between the new and the old agent state at
+        every update (``tree_where``) kept both alive in the loop, so XLA copied the carried
+        weights each update: ~8% of a one-seed CPU SAC transition (one process, the two
+        programs alternating, 9 rounds, twice: 0.92 and 0.93 of the time with it).
         """
         new, metrics = self._agent_update(rs.agent, rs.norm, rs.replay, key, rs.step)
         loss_ok = all_finite([v for k, v in metrics.items() if k.endswith("_loss")])
@@ -199,8 +204,7 @@ class Train:
         alive = rs.reason == 0
         fail = alive & (reason > 0)
         keep = alive & (reason == 0)
-        agent = tree_where(keep, new, rs.agent)
-        rs = rs.replace(agent=agent, reason=jnp.where(fail, reason, rs.reason),
+        rs = rs.replace(agent=new, reason=jnp.where(fail, reason, rs.reason),
                         terminated_at=jnp.where(fail, rs.step, rs.terminated_at))
         return rs, metrics, keep
 
@@ -230,9 +234,17 @@ class Train:
         return ret.mean()
 
     def interval(self, rs: RunnerState) -> tuple[RunnerState, dict]:
-        """One log interval of one seed: collect + update, then evaluate; metrics averaged."""
+        """One log interval of one seed: collect + update, then evaluate; metrics averaged.
+
+        A seed that has diverged (in this interval or before) gets back, at the interval's end,
+        the agent it had at its start: the agent of a diverged seed is the one from the start of
+        the interval it diverged in, at every interval's end and in the final state (finite,
+        whatever its updates produced after the divergence). Its metrics count only up to its
+        last finite update, and its curves end at the divergence (:meth:`collect`).
+        """
         n = self.config.num_envs
         sch = self.schedule
+        agent_at_start = rs.agent
 
         def update_body(carry, k):
             rs, acc, count = carry
@@ -249,7 +261,7 @@ class Train:
             if hasattr(self.agent, "model_step") and getattr(self.agent, "learned_model", False):
                 k_upd, k_model = jax.random.split(k_upd)
                 model_state, model_metrics = self.agent.model_step(rs.agent, rs.norm, rs.replay, k_model, rs.step)
-                rs = rs.replace(agent=tree_where(rs.reason == 0, model_state, rs.agent))
+                rs = rs.replace(agent=model_state)
                 del model_metrics  # the model reports its quality through interval_metrics
             (rs, acc, count), _ = jax.lax.scan(update_body, (rs, acc, count),
                                                jax.random.split(k_upd, sch.updates_per_step))
@@ -258,6 +270,7 @@ class Train:
         zero = jax.tree_util.tree_map(jnp.zeros_like, self._metric_template(rs))
         init = (rs, zero, jnp.zeros(()), jnp.zeros(()), jnp.zeros(()))
         (rs, acc, count, ret_sum, ep_count), _ = jax.lax.scan(step_body, init, None, length=sch.steps_per_interval)
+        rs = rs.replace(agent=tree_where(rs.reason == 0, rs.agent, agent_at_start))
         metrics = jax.tree_util.tree_map(lambda a: a / jnp.maximum(count, 1.0), acc)
         metrics = {k: jnp.where(count > 0, v, jnp.nan) for k, v in metrics.items()}
         key, k_eval = jax.random.split(rs.key)
