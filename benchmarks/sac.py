@@ -3,6 +3,7 @@ learning check. Every comparison is measured side by side in one invocation and 
 a median ratio (this machine is noisy; absolute times mean something only on a GPU).
 
     python benchmarks/sac.py speed      # ours vs brax SAC; CE-oracle H=5 and Retrace H=5 costs; 9 vs 1 seeds
+    python benchmarks/sac.py turns      # ours vs brax SAC taking turns, interval against epoch (the goal row)
     python benchmarks/sac.py learning   # InvertedPendulum (paper budget), Cartpole swing-up (quick budget)
 
 brax 0.14.2's trainer needs jax < 0.10 (google/brax#671), so it runs from its own venv
@@ -260,7 +261,6 @@ def speed(args) -> dict:
     from dimreturn.config import Config
 
     where = machine()  # before anything runs: its load average is the machine's, not ours
-    turns = taking_turns(args.peer_python, args.rounds)
     env, T = "inverted_pendulum", args.transitions
     common = dict(budget="paper", seeds=1, total_steps=T, num_evals=5, eval_envs=1)
     base = Config(env, agent="sac", **common)
@@ -294,7 +294,7 @@ def speed(args) -> dict:
     result = dict(
         settings=dict(env=env, transitions=T, num_envs=1, batch=256, action_repeat=base.action_repeat,
                       updates_per_transition=1, repeats=args.repeats, expansion_repeats=args.expansion_repeats),
-        machine=where, raw=rows, turns=turns,
+        machine=where, raw=rows,
         ours_steps_per_s=ours_sps, brax_steps_per_s=brax_sps, ratio_vs_brax=ours_sps / brax_sps,
         ce5_over_h0=ours_sps / med("ce5", lambda x: x["steps_per_s"]),
         rt5_over_h0=ours_sps / med("rt5", lambda x: x["steps_per_s"]),
@@ -358,20 +358,32 @@ def _code(m: dict) -> str:
 
 
 def markdown(mode: str, r: dict) -> str:
+    if mode == "turns":
+        m, t = r["machine"], r["turns"]
+        per = t["transitions_per_round"]
+        rows = "\n".join(f"| {i} | {1e3 * o / per:.2f} | {1e3 * b / per:.2f} | {b / o:.2f} |"
+                          for i, (o, b) in enumerate(zip(t["ours_s"], t["brax_s"])) if i > 0)
+        return (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
+                f"{_code(m)}; brax's trainer on jax {t['brax_jax']}, ours on jax {m['jax']}.\n\n"
+                f"InvertedPendulum, paper settings (1 env, batch 256, action repeat 4, one update per "
+                f"transition). One process each, taking turns: one log interval of ours (its evaluation timed "
+                f"apart and taken out) against one epoch of brax's trainer (its own `training/sps`), {per} "
+                f"transitions each, which side goes first alternating; round 0 (brax's compile and warm-up) "
+                f"left out.\n\n"
+                f"**Ours / brax: {t['ratio']:.2f}** (goal >= 1.0), the median over {len(t['ratios'])} rounds of "
+                f"brax's seconds over ours; ours {t['ours_per_s']:.0f} and brax {t['brax_per_s']:.0f} transitions/s "
+                f"(median rounds).\n\n"
+                "| round | ours, ms per transition | brax, ms per transition | ratio brax / ours |\n"
+                "|---|---|---|---|\n" + rows + "\n")
     if mode == "speed":
         m, s = r["machine"], r["settings"]
         c = r["ce5_costs"]
         t = c["median_s"]
-        tt = r["turns"]
         head = (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
                 f"{_code(m)}.\n\n")
-        lines = [head, f"InvertedPendulum, 1 env, batch 256, one update per transition. Taking turns: one "
-                 f"process each, one log interval of ours (its evaluation timed apart and taken out) and one "
-                 f"epoch of brax's trainer in turn, which goes first alternating, {tt['rounds']} rounds of "
-                 f"{tt['transitions_per_round']} transitions (the first, with brax's compile, left out). Whole "
-                 f"runs: {s['transitions']} transitions; {s['repeats']} (ours, brax) pairs run back to back, "
-                 f"each giving one ratio, and {s.get('expansion_repeats', s['repeats'])} whole expansion runs, "
-                 f"interleaved with them; medians.\n",
+        lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
+                 f"transition; {s['repeats']} (ours, brax) pairs run back to back, each giving one ratio, and "
+                 f"{s.get('expansion_repeats', s['repeats'])} whole expansion runs, interleaved with them; medians.\n",
                  "| quantity | value | goal |", "|---|---|---|",
                  f"| ours SAC H=0, transitions/s, whole run (warm-up and evaluations included) "
                  f"| {r['ours_steps_per_s']:.0f} | |",
@@ -379,13 +391,9 @@ def markdown(mode: str, r: dict) -> str:
                  f"warm-up excluded) | {r['ours_train_steps_per_s']:.0f} | |",
                  f"| brax SAC, transitions/s (its `training/sps`: median epoch, compile, evaluations and "
                  f"warm-up excluded) | {r['brax_steps_per_s']:.0f} | |",
-                 f"| ours / brax taking turns, like for like: median over {len(tt['ratios'])} rounds of brax's "
-                 f"epoch seconds over ours for the same {tt['transitions_per_round']} transitions (rounds "
-                 f"{min(tt['ratios']):.2f} to {max(tt['ratios']):.2f}; ours {tt['ours_per_s']:.0f}, brax "
-                 f"{tt['brax_per_s']:.0f} transitions/s, median rounds) | **{tt['ratio']:.2f}** | >= 1.0 |",
-                 f"| ratio ours / brax, like for like: median of the whole-run pairs' ratios "
+                 f"| ratio ours / brax, like for like: median of the pairs' ratios "
                  f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_like_for_like_per_repeat'])}) "
-                 f"| {r['ratio_vs_brax_like_for_like']:.2f} | |",
+                 f"| {r['ratio_vs_brax_like_for_like']:.2f} | >= 1.0 (see `turns`) |",
                  f"| ratio ours (whole run) / brax: median of the pairs' ratios "
                  f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_per_repeat'])}) "
                  f"| {r['ratio_vs_brax_median_of_repeats']:.2f} | |",
@@ -418,16 +426,19 @@ def markdown(mode: str, r: dict) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("mode", choices=("speed", "learning"))
+    p.add_argument("mode", choices=("speed", "turns", "learning"))
     p.add_argument("--peer-python", default="/work/peers/brax-sac/bin/python")
     p.add_argument("--transitions", type=int, default=4000)
     p.add_argument("--repeats", type=int, default=7, help="speed: (ours, brax) whole-run pairs")
-    p.add_argument("--rounds", type=int, default=21, help="speed: rounds of ours and brax taking turns")
+    p.add_argument("--rounds", type=int, default=21, help="turns: rounds of ours and brax taking turns")
     p.add_argument("--expansion-repeats", type=int, default=3, help="speed: whole CE-oracle and Retrace H=5 runs")
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--envs", nargs="*")
     args = p.parse_args(argv)
-    result = speed(args) if args.mode == "speed" else learning(args)
+    if args.mode == "turns":
+        result = dict(machine=machine(), turns=taking_turns(args.peer_python, args.rounds))
+    else:
+        result = speed(args) if args.mode == "speed" else learning(args)
     RESULTS.mkdir(exist_ok=True)
     result = merged(args.mode, result)
     (RESULTS / f"sac_{args.mode}.json").write_text(json.dumps(result, indent=1, default=str))
