@@ -51,7 +51,7 @@ XLA compile of the training epoch; ``train_seconds_excl_compile`` sums epochs 2.
 extrapolates to the whole run at their rate, ``compile_seconds_est`` is epoch 1 minus a steady
 epoch. Use ``num_evals >= 3`` to get that split.
 
-``--turns`` lets another process take turns with brax's epochs (``benchmarks/sac.py speed`` runs
+``--turns`` lets another process take turns with brax's epochs (``benchmarks/sac.py turns`` runs
 ours between them): the runner prints ``TURN <seconds>`` after the initial evaluation (0) and
 after each epoch (that epoch's seconds, as ``training/sps`` counts them), then waits for a line on
 stdin before the next epoch; nothing of brax's own timing changes (the wait is outside its epochs).
