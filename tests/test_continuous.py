@@ -197,3 +197,55 @@ def test_the_gradient_statistics_are_those_of_all_parameters_as_one_vector():
     assert float(stats["mean"]) == pytest.approx(flat.mean(), rel=1e-5)
     assert float(stats["abs_mean"]) == pytest.approx(np.abs(flat).mean(), rel=1e-5)
     assert float(stats["std"]) == pytest.approx(flat.std(), rel=1e-5)
+
+
+def _tanh_gaussian_log_prob(mean, std, raw):
+    """log density of ``tanh(u)``, ``u ~ N(mean, std^2)`` (diagonal), in float64."""
+    mean, std, raw = (np.asarray(x, np.float64) for x in (mean, std, raw))
+    gauss = -0.5 * (((raw - mean) / std) ** 2 + np.log(2 * np.pi)) - np.log(std)
+    return float(np.sum(gauss - np.log1p(-np.tanh(raw) ** 2)))
+
+
+@pytest.mark.parametrize("agent", ["sac", "ddpg"])
+def test_retrace_target_on_replay_windows_matches_the_recursive_definition(agent):
+    """eq:n_step_retrace in its recursive form, backwards along each replayed window:
+    ``G_t = r_t + gamma (V(s_{t+1}) + c_{t+1} (G_{t+1} - Q'(s_{t+1}, a_{t+1})))``, ``G_H = r_H + gamma V(s_{H+1})``;
+    a termination at ``t`` leaves ``G_t = r_t``, a truncation ``G_t = r_t + gamma V(s_{t+1})`` of the real
+    next observation. ``c_t = min(1, pi(a_t|s_t) / mu(a_t|s_t))`` from the replayed ``obs[t]`` (the
+    agent may read ``next_obs[t-1]``), pi in float64 from the policy's mean and std; ``V`` is the
+    agent's value function (the SAC target of ``test_critic_targets_carry_no_gradient``) with the
+    same key, as SAC's ``V`` is one action sample."""
+    H = 4
+    env = LinearEnv(limit=2.0, episode_steps=6)  # windows with terminations and truncations
+    cfg = Config("inverted_pendulum", agent=agent, expansion="retrace", horizon=H, budget="smoke")
+    tr, rs = warm(cfg, env)
+    ag, p, norm = tr.agent, rs.agent.params, rs.norm
+    w = jax.device_get(rb.sample_windows(rs.replay, jax.random.PRNGKey(1), 64, H + 1))
+    key = jax.random.PRNGKey(2)
+    v = np.asarray(ag._value(p, p.target_critic, norm, jnp.asarray(w["next_obs"]), key), np.float64)
+    q = np.asarray(ag.critic_net.apply(p.target_critic, norm(jnp.asarray(w["obs"])), jnp.asarray(w["action"])).min(-1),
+                   np.float64)
+    mean, std = (np.asarray(x) for x in ag._dist(p.policy if agent == "sac" else p.target_policy,
+                                                   norm(jnp.asarray(w["obs"]))))
+    # A behaviour density that makes pi/mu = exp(-u), u ~ U(-1, 1): half the ratios clipped at 1
+    # (uniform warm-up actions alone give ratios of 1e-30 for DDPG's narrow noise).
+    offsets = np.random.default_rng(0).uniform(-1, 1, w["log_prob"].shape)
+    w["log_prob"] = np.asarray([[_tanh_gaussian_log_prob(mean[i, t], std[i, t], w["raw_action"][i, t]) + offsets[i, t]
+                                 for t in range(H + 1)] for i in range(offsets.shape[0])], np.float32)
+    y = np.asarray(ag._retrace_target(p, norm, jax.tree_util.tree_map(jnp.asarray, w), key))
+    gamma, kinds, traces = cfg.gamma, set(), []
+    for i in range(y.shape[0]):
+        ends = [t for t in range(H + 1) if w["terminated"][i, t] or w["truncated"][i, t]]
+        last = ends[0] if ends else H
+        kinds.add("terminated" if ends and w["terminated"][i, last] else "truncated" if ends else "full")
+        g = float(w["reward"][i, last])
+        if not w["terminated"][i, last]:
+            g += gamma * v[i, last]
+        for t in range(last - 1, -1, -1):
+            c = min(1.0, np.exp(_tanh_gaussian_log_prob(mean[i, t + 1], std[i, t + 1], w["raw_action"][i, t + 1])
+                                - float(w["log_prob"][i, t + 1])))
+            traces.append(c)
+            g = float(w["reward"][i, t]) + gamma * (v[i, t] + c * (g - q[i, t + 1]))
+        assert float(y[i]) == pytest.approx(g, rel=1e-4, abs=1e-4), (i, last)
+    assert kinds == {"terminated", "truncated", "full"}, kinds
+    assert min(traces) < 0.9 and max(traces) == 1.0  # some ratios clipped, some not
