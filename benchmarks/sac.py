@@ -4,6 +4,7 @@ a median ratio (this machine is noisy; absolute times mean something only on a G
 
     python benchmarks/sac.py speed      # ours vs brax SAC; CE-oracle H=5 and Retrace H=5 costs; 9 vs 1 seeds
     python benchmarks/sac.py turns      # ours vs brax SAC taking turns, interval against epoch (the goal row)
+    python benchmarks/sac.py costs      # per update: CE-oracle H=5 and Retrace H=5 over H=0 and over their raw work
     python benchmarks/sac.py learning   # InvertedPendulum (paper budget), Cartpole swing-up (quick budget)
 
 brax 0.14.2's trainer needs jax < 0.10 (google/brax#671), so it runs from its own venv
@@ -181,14 +182,21 @@ def ours(config) -> dict:
                 final_returns=[float(x) for x in final], curve=m.groupby("step").eval_return.mean().to_dict())
 
 
-def expansion_costs(base, ce, rounds: int = 7, n: int = 50) -> dict:
-    """Seconds per gradient update (one seed) of ``base`` (H=0) and of the critic-expansion config
-    ``ce``, and of the raw simulator work of one ``ce`` target: ``batch * particles * horizon``
-    env steps from restored snapshots in one vmapped scan, with zero actions (``simulator``) and
-    with the actions of the policy the target rolls out (``simulator_policy``: what any
-    implementation must compute). The four programs are compiled first and then timed in
-    interleaved rounds, so that one round's ratio ``ce / (base + simulator)`` sees one machine
-    state; the medians over rounds are reported."""
+def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
+    """Seconds per gradient update (one seed) of ``base`` (H=0), of the critic-expansion config
+    ``ce`` and of the Retrace config ``rt``, and of the raw work that each adds to the H=0 update:
+
+    * ``simulator``: one ``ce`` target's ``batch * particles * horizon`` env steps from restored
+      snapshots in one vmapped scan, with zero actions; ``simulator_policy``: the same, taking the
+      actions of the policy the target rolls out (what any implementation must compute);
+    * ``retrace_passes``: the network passes a Retrace target needs beyond the H=0 target's, the
+      policy (and its action sample) at ``batch * H`` more states and the twin target critic at
+      ``batch * 2H`` more (state, action) pairs (``V(s_1..s_{H+1})`` and ``Q'(s_t, a_t)``,
+      ``t = 1..H``, against ``V(s_1)``).
+
+    The programs are compiled first and then timed in interleaved rounds, so that one round's
+    ratios (``ce / (h0 + simulator)``, ``rt / (h0 + retrace_passes)``) see one machine state; the
+    medians over rounds are reported."""
     import jax
     import jax.numpy as jnp
 
@@ -208,6 +216,7 @@ def expansion_costs(base, ce, rounds: int = 7, n: int = 50) -> dict:
         return tr, rs, updates
 
     _, rs0, updates0 = updates_of(base)
+    tr_rt, rs_rt, updates_rt = updates_of(rt)
     tr, rs, updates = updates_of(ce)
     env, B, P, H = tr.env, ce.batch_size, ce.particles, ce.horizon
     snapshots = rb.sample(rs.replay, jax.random.PRNGKey(1), B * P)["next_snapshot"]
@@ -228,10 +237,25 @@ def expansion_costs(base, ce, rounds: int = 7, n: int = 50) -> dict:
             return jax.lax.scan(body, states, jax.random.split(key, H))[1]
         return raw
 
+    ag, Hr = tr_rt.agent, rt.horizon
+    w = rb.sample_windows(rs_rt.replay, jax.random.PRNGKey(1), rt.batch_size, Hr + 1)
+    extra_obs = rs_rt.norm(w["next_obs"][:, 1:])  # batch * H states ...
+    extra_actions = w["action"][:, 1:]  # ... and H replayed actions at the states before them
+
+    @jax.jit
+    def retrace_passes(p, key):
+        def body(total, k):
+            a, ent = ag._target_action(p, extra_obs, k)
+            q = ag.critic_net.apply(p.target_critic, jnp.concatenate([extra_obs, extra_obs], 1),
+                                    jnp.concatenate([a, extra_actions], 1))
+            return total + q.sum() + ent.sum(), None
+        return jax.lax.scan(body, jnp.zeros(()), jax.random.split(key, n))[0]
+
     # (program, arguments, updates per call, calls per round): each timed piece lasts >= ~0.3 s.
-    programs = {"h0": (updates0, (rs0,), n, 1), "ce": (updates, (rs,), n, 1),
+    programs = {"h0": (updates0, (rs0,), n, 1), "ce": (updates, (rs,), n, 1), "rt": (updates_rt, (rs_rt,), n, 1),
                 "simulator": (simulator(False), (snapshots, jax.random.PRNGKey(2)), 1, 10),
-                "simulator_policy": (simulator(True), (snapshots, jax.random.PRNGKey(2)), 1, 10)}
+                "simulator_policy": (simulator(True), (snapshots, jax.random.PRNGKey(2)), 1, 10),
+                "retrace_passes": (retrace_passes, (rs_rt.agent.params, jax.random.PRNGKey(2)), n, 3)}
     for f, args, _, _ in programs.values():
         jax.block_until_ready(f(*args))
     times = {k: [] for k in programs}
@@ -241,10 +265,14 @@ def expansion_costs(base, ce, rounds: int = 7, n: int = 50) -> dict:
             for _ in range(calls):
                 jax.block_until_ready(f(*args))
             times[k].append((time.perf_counter() - t0) / (per * calls))
-    over_raw = [c / (h + s) for c, h, s in zip(times["ce"], times["h0"], times["simulator"])]
-    over_policy = [c / (h + s) for c, h, s in zip(times["ce"], times["h0"], times["simulator_policy"])]
+    ratio = lambda num, *den: statistics.median(  # noqa: E731
+        a / sum(d) for a, *d in zip(times[num], *(times[k] for k in den)))
     return dict(rounds=rounds, times_s=times, median_s={k: statistics.median(v) for k, v in times.items()},
-                ce_over_raw=statistics.median(over_raw), ce_over_raw_with_policy=statistics.median(over_policy))
+                ce_over_raw=ratio("ce", "h0", "simulator"),
+                ce_over_raw_with_policy=ratio("ce", "h0", "simulator_policy"),
+                rt_over_h0_update=ratio("rt", "h0"), rt_over_raw=ratio("rt", "h0", "retrace_passes"),
+                raw_rt_over_h0=ratio("retrace_passes", "h0") + 1.0,
+                settings=dict(env=base.env, batch=base.batch_size, ce_horizon=H, ce_particles=P, rt_horizon=Hr))
 
 
 def machine() -> dict:
@@ -256,16 +284,28 @@ def machine() -> dict:
                 load_before=os.getloadavg()[0], jax=jax.__version__, code=git_state())
 
 
-# ----- the two modes ------------------------------------------------------------------------
+# ----- the modes -----------------------------------------------------------------------------
+def configs(transitions: int):
+    """SAC H=0, SAC-CE-oracle H=5 and SAC-Retrace H=5 on InvertedPendulum at the paper's settings."""
+    from dimreturn.config import Config
+
+    common = dict(budget="paper", seeds=1, total_steps=transitions, num_evals=5, eval_envs=1)
+    return (Config("inverted_pendulum", agent="sac", **common),
+            Config("inverted_pendulum", agent="sac", expansion="critic", model="oracle", horizon=5, **common),
+            Config("inverted_pendulum", agent="sac", expansion="retrace", horizon=5, **common))
+
+
+def costs(args) -> dict:
+    where = machine()
+    return dict(machine=where, costs=expansion_costs(*configs(args.transitions), rounds=args.rounds))
+
+
 def speed(args) -> dict:
     from dimreturn.config import Config
 
     where = machine()  # before anything runs: its load average is the machine's, not ours
     env, T = "inverted_pendulum", args.transitions
-    common = dict(budget="paper", seeds=1, total_steps=T, num_evals=5, eval_envs=1)
-    base = Config(env, agent="sac", **common)
-    ce5 = Config(env, agent="sac", expansion="critic", model="oracle", horizon=5, **common)
-    rt5 = Config(env, agent="sac", expansion="retrace", horizon=5, **common)
+    base, ce5, rt5 = configs(T)
     programs = {"ours": Compiled(base), "ce5": Compiled(ce5), "rt5": Compiled(rt5)}
     rows: dict[str, list] = {"ours": [], "brax": [], "ce5": [], "rt5": []}
     # Interleaved, so slow spells hit both sides alike; each (ours, brax) pair runs back to back
@@ -286,7 +326,7 @@ def speed(args) -> dict:
     brax_sps = med("brax", lambda x: x["transitions_per_s_median"])
     whole = [o["steps_per_s"] / b["transitions_per_s_median"] for o, b in zip(rows["ours"], rows["brax"])]
     like = [o["train_steps_per_s"] / b["transitions_per_s_median"] for o, b in zip(rows["ours"], rows["brax"])]
-    costs = expansion_costs(base, ce5)
+    costs = expansion_costs(base, ce5, rt5)
     seeds = {}
     for s in (1, 9):
         cfg = Config(env, agent="sac", budget="paper", seeds=s, total_steps=min(T, 3000), num_evals=3, eval_envs=1)
@@ -357,7 +397,39 @@ def _code(m: dict) -> str:
     return f", code {git['commit'][:7]}{' with uncommitted changes' if git.get('dirty') else ''}"
 
 
+def cost_rows(c: dict) -> list[str]:
+    """Table rows of :func:`expansion_costs` (per update, one seed)."""
+    t = c["median_s"]
+    rows = [f"| CE-oracle H=5 update over raw cost (simulator steps + H=0 update), median of "
+            f"{c['rounds']} interleaved rounds | {c['ce_over_raw']:.2f}x | <= 1.3x |",
+            f"| the same, the raw simulator steps taking the policy's actions | "
+            f"{c['ce_over_raw_with_policy']:.2f}x | |",
+            f"| per update, ms: H=0 {1e3 * t['h0']:.1f}, CE-oracle H=5 {1e3 * t['ce']:.1f}; its simulator "
+            f"steps {1e3 * t['simulator']:.1f}, with the policy's actions {1e3 * t['simulator_policy']:.1f} | | |"]
+    if "rt" in t:  # runs before 2026-12-17 did not time the Retrace update apart
+        rows += [f"| Retrace H=5 update over H=0 update | {c['rt_over_h0_update']:.2f}x | <= 1.15x |",
+                 f"| Retrace H=5 update over raw cost (H=0 update + the network passes Retrace adds) "
+                 f"| {c['rt_over_raw']:.2f}x | |",
+                 f"| raw cost over H=0 update: the least a Retrace H=5 update can cost over H=0 on this "
+                 f"machine | {c['raw_rt_over_h0']:.2f}x | |",
+                 f"| per update, ms: Retrace H=5 {1e3 * t['rt']:.1f}; the passes it adds "
+                 f"{1e3 * t['retrace_passes']:.1f} | | |"]
+    return rows
+
+
 def markdown(mode: str, r: dict) -> str:
+    if mode == "costs":
+        m, c = r["machine"], r["costs"]
+        s = c["settings"]
+        return (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
+                f"{_code(m)}.\n\n"
+                f"InvertedPendulum, paper settings (batch {s['batch']}), one seed: seconds per gradient update of "
+                f"SAC H=0, SAC-CE-oracle H={s['ce_horizon']} ({s['ce_particles']} particle(s)) and SAC-Retrace "
+                f"H={s['rt_horizon']}, each update a compiled scan of 50, and of the raw work each adds (the "
+                f"simulator steps of a CE target; the policy at batch x H more states and the twin target "
+                f"critic at batch x 2H more pairs for Retrace), timed in {c['rounds']} interleaved rounds; "
+                f"medians of the per-round ratios.\n\n"
+                "| quantity | value | goal |\n|---|---|---|\n" + "\n".join(cost_rows(c)) + "\n")
     if mode == "turns":
         m, t = r["machine"], r["turns"]
         per = t["transitions_per_round"]
@@ -378,7 +450,6 @@ def markdown(mode: str, r: dict) -> str:
     if mode == "speed":
         m, s = r["machine"], r["settings"]
         c = r["ce5_costs"]
-        t = c["median_s"]
         head = (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
                 f"{_code(m)}.\n\n")
         lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
@@ -398,12 +469,7 @@ def markdown(mode: str, r: dict) -> str:
                  f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_per_repeat'])}) "
                  f"| {r['ratio_vs_brax_median_of_repeats']:.2f} | |",
                  f"| CE-oracle H=5 cost over H=0 (run time) | {r['ce5_over_h0']:.2f}x | |",
-                 f"| CE-oracle H=5 update over raw cost (simulator steps + H=0 update), median of "
-                 f"{c['rounds']} interleaved rounds | {r['ce5_over_raw']:.2f}x | <= 1.3x |",
-                 f"| the same, the raw simulator steps taking the policy's actions | "
-                 f"{c['ce_over_raw_with_policy']:.2f}x | |",
-                 f"| per update, ms: H=0 {1e3 * t['h0']:.1f}, CE-oracle H=5 {1e3 * t['ce']:.1f}; its simulator "
-                 f"steps {1e3 * t['simulator']:.1f}, with the policy's actions {1e3 * t['simulator_policy']:.1f} | | |",
+                 *cost_rows(c),
                  f"| Retrace H=5 cost over H=0 (run time) | {r['rt5_over_h0']:.2f}x | <= 1.15x |"]
         for s_, v in r["seeds"].items():
             lines.append(f"| {s_} seed(s) in one program: compile / run s | {v['compile_s']:.1f} / {v['run_s']:.1f} | |")
@@ -426,17 +492,21 @@ def markdown(mode: str, r: dict) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("mode", choices=("speed", "turns", "learning"))
+    p.add_argument("mode", choices=("speed", "turns", "costs", "learning"))
     p.add_argument("--peer-python", default="/work/peers/brax-sac/bin/python")
     p.add_argument("--transitions", type=int, default=4000)
     p.add_argument("--repeats", type=int, default=7, help="speed: (ours, brax) whole-run pairs")
-    p.add_argument("--rounds", type=int, default=21, help="turns: rounds of ours and brax taking turns")
+    p.add_argument("--rounds", type=int, default=None,
+                   help="turns: rounds of ours and brax taking turns (default 21); costs: interleaved rounds (default 7)")
     p.add_argument("--expansion-repeats", type=int, default=3, help="speed: whole CE-oracle and Retrace H=5 runs")
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--envs", nargs="*")
     args = p.parse_args(argv)
     if args.mode == "turns":
-        result = dict(machine=machine(), turns=taking_turns(args.peer_python, args.rounds))
+        result = dict(machine=machine(), turns=taking_turns(args.peer_python, args.rounds or 21))
+    elif args.mode == "costs":
+        args.rounds = args.rounds or 7
+        result = costs(args)
     else:
         result = speed(args) if args.mode == "speed" else learning(args)
     RESULTS.mkdir(exist_ok=True)

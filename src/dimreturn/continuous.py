@@ -134,7 +134,10 @@ class ContinuousAgent:
     def sample(self, policy_params: Any, nobs: jax.Array, key: jax.Array
                ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Behaviour sample: (action, pre-tanh action, log-prob), reparameterised."""
-        mean, std = self._dist(policy_params, nobs)
+        return self._draw(*self._dist(policy_params, nobs), key)
+
+    @staticmethod
+    def _draw(mean: jax.Array, std: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         raw = mean + std * jax.random.normal(key, mean.shape)
         return jnp.tanh(raw), raw, tanh_log_prob(mean, std, raw)
 
@@ -155,12 +158,19 @@ class ContinuousAgent:
             return self.sample(state.params.policy, norm(obs), key)[0]
         return jnp.tanh(self.policy_net.apply(state.params.policy, norm(obs)))
 
-    def _target_action(self, params: Params, nobs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Action and entropy bonus of the policy that targets evaluate."""
+    def _target_dist(self, params: Params, nobs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Pre-tanh mean and std of the policy that targets evaluate (DDPG: the target policy's)."""
+        return self._dist(params.policy if self.sac else params.target_policy, nobs)
+
+    def _target_action(self, params: Params, nobs: jax.Array, key: jax.Array, dist=None
+                       ) -> tuple[jax.Array, jax.Array]:
+        """Action and entropy bonus of the policy that targets evaluate; ``dist``: its
+        :meth:`_target_dist` at ``nobs`` where the caller has it already."""
+        mean, std = self._target_dist(params, nobs) if dist is None else dist
         if self.sac:
-            a, _, logp = self.sample(params.policy, nobs, key)
+            a, _, logp = self._draw(mean, std, key)
             return a, -self.alpha(params) * logp
-        return jnp.tanh(self.policy_net.apply(params.target_policy, nobs)), jnp.zeros(nobs.shape[:-1])
+        return jnp.tanh(mean), jnp.zeros(nobs.shape[:-1])
 
     def _value(self, params: Params, critic: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
         """``V(s) = min_i Q_i(s, a) - alpha log pi(a|s)``, one action sample (``eq:n_step_q``)."""
@@ -202,13 +212,22 @@ class ContinuousAgent:
         return y, pvar
 
     def _retrace_target(self, params: Params, norm: Normalizer, w: Any, key: jax.Array) -> jax.Array:
-        """Retrace over replayed windows ``[B, H+1]`` (eq:n_step_retrace)."""
-        obs_t = norm(w["obs"][:, 1:])  # s_1..s_H
-        q = self.critic_net.apply(params.target_critic, obs_t, w["action"][:, 1:]).min(-1)
-        v = self._value(params, params.target_critic, norm, w["next_obs"], key)  # V(s_1..s_{H+1})
-        pi_params = params.policy if self.sac else params.target_policy
-        mean, std = self._dist(pi_params, obs_t)
-        log_pi = tanh_log_prob(mean, std, w["raw_action"][:, 1:])
+        """Retrace over replayed windows ``[B, H+1]`` (eq:n_step_retrace).
+
+        One policy pass and one target-critic pass per window: both read ``s_t`` (``t = 1..H+1``)
+        from the real next observations ``next_obs[t-1]``, for ``V(s_t)`` and, ``t <= H``, for the
+        replayed ``Q'(s_t, a_t)`` and ``pi(a_t|s_t)``. ``next_obs[t-1]`` is ``obs[t]`` wherever
+        the trace reaches ``t``; the two differ only after an episode end, where ``c_t = 0`` and
+        ``Q'(s_t, a_t)`` is not used.
+        """
+        H = self.horizon
+        nobs = norm(w["next_obs"])  # s_1..s_{H+1}
+        mean, std = dist = self._target_dist(params, nobs)
+        a, ent = self._target_action(params, nobs, key, dist)
+        q = self.critic_net.apply(params.target_critic, jnp.concatenate([nobs, nobs[:, :H]], 1),
+                                  jnp.concatenate([a, w["action"][:, 1:]], 1)).min(-1)
+        v, q = q[:, :H + 1] + ent, q[:, H + 1:]  # V(s_1..s_{H+1}), Q'(s_1..s_H, a_1..a_H)
+        log_pi = tanh_log_prob(mean[:, :H], std[:, :H], w["raw_action"][:, 1:])
         traces = jnp.exp(jnp.minimum(0.0, log_pi - w["log_prob"][:, 1:]))
         return jax.vmap(estimators.retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
             w["reward"], q, v, traces, w["terminated"], w["truncated"], self.gamma, self.hp.retrace_lambda)
