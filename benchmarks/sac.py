@@ -17,6 +17,7 @@ new keys, so repeats time running, not compiling (the compile times are reported
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -203,9 +204,14 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
     from dimreturn import replay as rb
     from dimreturn.train import Train
 
+    flops = {}
+
     def updates_of(config):
         tr = Train(config.replace(seeds=1))
         rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
+        one = jax.jit(lambda rs, k: tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step))
+        if config.expansion != "critic":  # the simulator's loops would be counted once per loop
+            flops[config.expansion] = _flops(one, rs, jax.random.PRNGKey(0))
 
         @jax.jit
         def updates(rs):
@@ -242,15 +248,16 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
     extra_obs = rs_rt.norm(w["next_obs"][:, 1:])  # batch * H states ...
     extra_actions = w["action"][:, 1:]  # ... and H replayed actions at the states before them
 
-    @jax.jit
-    def retrace_passes(p, key):
+    @functools.partial(jax.jit, static_argnums=2)
+    def retrace_passes(p, key, times=n):
         def body(total, k):
             a, ent = ag._target_action(p, extra_obs, k)
             q = ag.critic_net.apply(p.target_critic, jnp.concatenate([extra_obs, extra_obs], 1),
                                     jnp.concatenate([a, extra_actions], 1))
             return total + q.sum() + ent.sum(), None
-        return jax.lax.scan(body, jnp.zeros(()), jax.random.split(key, n))[0]
+        return jax.lax.scan(body, jnp.zeros(()), jax.random.split(key, times))[0]
 
+    flops["retrace_passes"] = _flops(retrace_passes, rs_rt.agent.params, jax.random.PRNGKey(2), 1)
     # (program, arguments, updates per call, calls per round): each timed piece lasts >= ~0.3 s.
     programs = {"h0": (updates0, (rs0,), n, 1), "ce": (updates, (rs,), n, 1), "rt": (updates_rt, (rs_rt,), n, 1),
                 "simulator": (simulator(False), (snapshots, jax.random.PRNGKey(2)), 1, 10),
@@ -271,8 +278,16 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
                 ce_over_raw=ratio("ce", "h0", "simulator"),
                 ce_over_raw_with_policy=ratio("ce", "h0", "simulator_policy"),
                 rt_over_h0_update=ratio("rt", "h0"), rt_over_raw=ratio("rt", "h0", "retrace_passes"),
-                raw_rt_over_h0=ratio("retrace_passes", "h0") + 1.0,
+                raw_rt_over_h0=ratio("retrace_passes", "h0") + 1.0, flops=flops,
                 settings=dict(env=base.env, batch=base.batch_size, ce_horizon=H, ce_particles=P, rt_horizon=Hr))
+
+
+def _flops(jitted, *args) -> float:
+    """XLA's count of floating-point operations of one call of a jitted function (its compiled
+    cost analysis; a ``lax.scan`` body is counted once, so count one update, not a scan of them)."""
+    cost = jitted.lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost["flops"])
 
 
 def machine() -> dict:
@@ -336,8 +351,7 @@ def speed(args) -> dict:
                       updates_per_transition=1, repeats=args.repeats, expansion_repeats=args.expansion_repeats),
         machine=where, raw=rows,
         ours_steps_per_s=ours_sps, brax_steps_per_s=brax_sps, ratio_vs_brax=ours_sps / brax_sps,
-        ce5_over_h0=ours_sps / med("ce5", lambda x: x["steps_per_s"]),
-        rt5_over_h0=ours_sps / med("rt5", lambda x: x["steps_per_s"]),
+        **run_time_ratios(rows),
         ours_train_steps_per_s=med("ours", lambda x: x["train_steps_per_s"]),
         ratio_vs_brax_per_repeat=whole, ratio_vs_brax_like_for_like_per_repeat=like,
         ratio_vs_brax_median_of_repeats=statistics.median(whole),
@@ -346,6 +360,16 @@ def speed(args) -> dict:
         seeds={s: dict(compile_s=v["compile_s"], run_s=v["run_s"]) for s, v in seeds.items()},
     )
     return result
+
+
+def run_time_ratios(rows: dict) -> dict:
+    """Each whole expansion run's run time over that of our H=0 run of the same repeat (the two
+    run one after the other), and the median over repeats: the machine drifts between repeats."""
+    out = {}
+    for key in ("ce5", "rt5"):
+        per = [o["steps_per_s"] / x["steps_per_s"] for o, x in zip(rows["ours"], rows[key])]
+        out[f"{key}_over_h0"], out[f"{key}_over_h0_per_repeat"] = statistics.median(per), per
+    return out
 
 
 def learning(args) -> dict:
@@ -414,6 +438,11 @@ def cost_rows(c: dict) -> list[str]:
                  f"machine | {c['raw_rt_over_h0']:.2f}x | |",
                  f"| per update, ms: Retrace H=5 {1e3 * t['rt']:.1f}; the passes it adds "
                  f"{1e3 * t['retrace_passes']:.1f} | | |"]
+    if "flops" in c:
+        f = c["flops"]
+        rows.append(f"| per update, GFLOP (XLA's cost analysis): H=0 {f['none'] / 1e9:.2f}, Retrace H=5 "
+                    f"{f['retrace'] / 1e9:.2f} ({f['retrace'] / f['none']:.2f}x), the passes it adds "
+                    f"{f['retrace_passes'] / 1e9:.2f} | | |")
     return rows
 
 
@@ -450,6 +479,10 @@ def markdown(mode: str, r: dict) -> str:
     if mode == "speed":
         m, s = r["machine"], r["settings"]
         c = r["ce5_costs"]
+
+        def per_repeat(key):  # runs before 2026-12-17 took the ratio of the medians
+            ratios = r.get(f"{key}_over_h0_per_repeat")
+            return f"; median of the repeats' ratios ({', '.join(f'{x:.1f}' for x in ratios)})" if ratios else ""
         head = (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
                 f"{_code(m)}.\n\n")
         lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
@@ -468,9 +501,9 @@ def markdown(mode: str, r: dict) -> str:
                  f"| ratio ours (whole run) / brax: median of the pairs' ratios "
                  f"({', '.join(f'{x:.2f}' for x in r['ratio_vs_brax_per_repeat'])}) "
                  f"| {r['ratio_vs_brax_median_of_repeats']:.2f} | |",
-                 f"| CE-oracle H=5 cost over H=0 (run time) | {r['ce5_over_h0']:.2f}x | |",
+                 f"| CE-oracle H=5 cost over H=0 (run time{per_repeat('ce5')}) | {r['ce5_over_h0']:.2f}x | |",
                  *cost_rows(c),
-                 f"| Retrace H=5 cost over H=0 (run time) | {r['rt5_over_h0']:.2f}x | <= 1.15x |"]
+                 f"| Retrace H=5 cost over H=0 (run time{per_repeat('rt5')}) | {r['rt5_over_h0']:.2f}x | <= 1.15x |"]
         for s_, v in r["seeds"].items():
             lines.append(f"| {s_} seed(s) in one program: compile / run s | {v['compile_s']:.1f} / {v['run_s']:.1f} | |")
         return "\n".join(lines) + "\n"
