@@ -4,12 +4,12 @@
         [--config '{"env": "inverted_pendulum", "expansion": "critic", "horizon": 5}']
 
 ``BASE`` and ``NEW`` are git revisions (``NEW`` defaults to the working tree). Each is checked out
-into a temporary worktree and served by its own persistent process, which compiles a one-seed SAC
-``Train.advance`` at the paper's settings (4000 transitions, 5 evaluations, 1 eval env, plus the
-``--config`` overrides) once, runs one warm-up interval, and then runs one interval per request.
+into a temporary worktree and served by its own persistent process, which compiles a SAC
+``Train.advance`` at the paper's settings (one seed, 4000 transitions, 5 evaluations, 1 eval env,
+plus the ``--config`` overrides, e.g. ``"seeds": 9``) once, runs one warm-up interval, and then runs one interval per request.
 The two processes take turns (the order alternating every round), so a slow spell of this shared
 machine hits both; the result is the median over rounds of the per-round ratio NEW / BASE of
-milliseconds per transition. Nothing is written; the rounds are printed.
+milliseconds per transition (of one seed). Nothing is written; the rounds are printed.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ ROOT = Path(__file__).resolve().parent.parent
 def worker(config_json: str) -> None:
     """Compile once, then time one interval per line read from stdin (ms per transition)."""
     import jax
-    import jax.numpy as jnp
 
     from dimreturn.config import Config
     from dimreturn.train import Train
@@ -40,10 +39,10 @@ def worker(config_json: str) -> None:
     config = Config(env, **{"agent": "sac", "budget": "paper", "seeds": 1, "total_steps": 4000, "num_evals": 5,
                             "eval_envs": 1, **kw})
     train = Train(config)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(1))
+    keys = train.keys()  # one per seed of the config
     start, advance = train.compile(keys)
     rs = jax.block_until_ready(advance(start(keys))[0])
-    n = train.schedule.steps_per_interval * config.num_envs
+    n = train.schedule.steps_per_interval * config.num_envs * config.seeds
     print("READY", flush=True)
     for _ in sys.stdin:
         t0 = time.perf_counter()
