@@ -6,7 +6,8 @@
 ``BASE`` and ``NEW`` are git revisions (``NEW`` defaults to the working tree). Each is checked out
 into a temporary worktree and served by its own persistent process, which compiles a SAC
 ``Train.advance`` at the paper's settings (one seed, 4000 transitions, 5 evaluations, 1 eval env,
-plus the ``--config`` overrides, e.g. ``"seeds": 9``) once, runs one warm-up interval, and then runs one interval per request.
+plus the ``--config`` overrides, e.g. ``"seeds": 9``) once, runs one warm-up interval, and then
+runs one interval per request.
 The two processes take turns (the order alternating every round), so a slow spell of this shared
 machine hits both; the result is the median over rounds of the per-round ratio NEW / BASE of
 milliseconds per transition (of one seed). Nothing is written; the rounds are printed.

@@ -209,8 +209,8 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
     def updates_of(config):
         tr = Train(config.replace(seeds=1))
         rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
-        one = jax.jit(lambda rs, k: tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step))
         if config.expansion != "critic":  # the simulator's loops would be counted once per loop
+            one = jax.jit(lambda rs, k: tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step))
             flops[config.expansion] = _flops(one, rs, jax.random.PRNGKey(0))
 
         @jax.jit
@@ -310,9 +310,9 @@ def configs(transitions: int):
             Config("inverted_pendulum", agent="sac", expansion="retrace", horizon=5, **common))
 
 
-def costs(args) -> dict:
+def costs(transitions: int, rounds: int) -> dict:
     where = machine()
-    return dict(machine=where, costs=expansion_costs(*configs(args.transitions), rounds=args.rounds))
+    return dict(machine=where, costs=expansion_costs(*configs(transitions), rounds=rounds))
 
 
 def speed(args) -> dict:
@@ -429,16 +429,15 @@ def cost_rows(c: dict) -> list[str]:
             f"| the same, the raw simulator steps taking the policy's actions | "
             f"{c['ce_over_raw_with_policy']:.2f}x | |",
             f"| per update, ms: H=0 {1e3 * t['h0']:.1f}, CE-oracle H=5 {1e3 * t['ce']:.1f}; its simulator "
-            f"steps {1e3 * t['simulator']:.1f}, with the policy's actions {1e3 * t['simulator_policy']:.1f} | | |"]
-    if "rt" in t:  # runs before 2026-12-17 did not time the Retrace update apart
-        rows += [f"| Retrace H=5 update over H=0 update | {c['rt_over_h0_update']:.2f}x | <= 1.15x |",
-                 f"| Retrace H=5 update over raw cost (H=0 update + the network passes Retrace adds) "
-                 f"| {c['rt_over_raw']:.2f}x | |",
-                 f"| raw cost over H=0 update: the least a Retrace H=5 update can cost over H=0 on this "
-                 f"machine | {c['raw_rt_over_h0']:.2f}x | |",
-                 f"| per update, ms: Retrace H=5 {1e3 * t['rt']:.1f}; the passes it adds "
-                 f"{1e3 * t['retrace_passes']:.1f} | | |"]
-    if "flops" in c:
+            f"steps {1e3 * t['simulator']:.1f}, with the policy's actions {1e3 * t['simulator_policy']:.1f} | | |",
+            f"| Retrace H=5 update over H=0 update | {c['rt_over_h0_update']:.2f}x | <= 1.15x |",
+            f"| Retrace H=5 update over raw cost (H=0 update + the network passes Retrace adds) "
+            f"| {c['rt_over_raw']:.2f}x | |",
+            f"| raw cost over H=0 update: the least a Retrace H=5 update can cost over H=0 on this "
+            f"machine | {c['raw_rt_over_h0']:.2f}x | |",
+            f"| per update, ms: Retrace H=5 {1e3 * t['rt']:.1f}; the passes it adds "
+            f"{1e3 * t['retrace_passes']:.1f} | | |"]
+    if "flops" in c:  # the speed run at 7ff9199 predates the count
         f = c["flops"]
         rows.append(f"| per update, GFLOP (XLA's cost analysis): H=0 {f['none'] / 1e9:.2f}, Retrace H=5 "
                     f"{f['retrace'] / 1e9:.2f} ({f['retrace'] / f['none']:.2f}x), the passes it adds "
@@ -480,9 +479,8 @@ def markdown(mode: str, r: dict) -> str:
         m, s = r["machine"], r["settings"]
         c = r["ce5_costs"]
 
-        def per_repeat(key):  # runs before 2026-12-17 took the ratio of the medians
-            ratios = r.get(f"{key}_over_h0_per_repeat")
-            return f"; median of the repeats' ratios ({', '.join(f'{x:.1f}' for x in ratios)})" if ratios else ""
+        def per_repeat(key):
+            return f"; median of the repeats' ratios ({', '.join(f'{x:.1f}' for x in r[f'{key}_over_h0_per_repeat'])})"
         head = (f"Machine: {m['cpu']} ({m['cores']} cores), {m['device']}, load before {m['load_before']:.1f}"
                 f"{_code(m)}.\n\n")
         lines = [head, f"InvertedPendulum, {s['transitions']} transitions, 1 env, batch 256, one update per "
@@ -538,8 +536,7 @@ def main(argv=None) -> int:
     if args.mode == "turns":
         result = dict(machine=machine(), turns=taking_turns(args.peer_python, args.rounds or 21))
     elif args.mode == "costs":
-        args.rounds = args.rounds or 7
-        result = costs(args)
+        result = costs(args.transitions, args.rounds or 7)
     else:
         result = speed(args) if args.mode == "speed" else learning(args)
     RESULTS.mkdir(exist_ok=True)
