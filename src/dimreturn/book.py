@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from dimreturn.config import BUDGET_NAMES, BUDGETS, Config
+from dimreturn.grids import within
 
 # ----- the chapters ------------------------------------------------------------------------------
 
@@ -189,19 +190,6 @@ class RunsFailed(RuntimeError):
     """Some runs of a page's grid failed; the page would show partial results, so it stops."""
 
 
-def _within(grid, axis: str, values):
-    """An override narrowed to the values ``grid`` has on ``axis`` (None stays None); a notebook's
-    ``envs`` parameter applies to each of its grids."""
-    if values is None:
-        return None
-    values = [values] if isinstance(values, (str, int, float)) else list(values)
-    full = getattr(grid, axis)
-    kept = [v for v in values if v in full]
-    if not kept:
-        raise ValueError(f"grid '{grid.name}' has none of the {axis} {values}; it has {', '.join(map(str, full))}")
-    return kept
-
-
 class Page:
     """What every notebook does around its figures.
 
@@ -238,8 +226,8 @@ class Page:
 
     # ----- data ----------------------------------------------------------------------------------
     def overrides_for(self, grid) -> dict[str, Any]:
-        return dict(envs=_within(grid, "envs", self.overrides["envs"]),
-                    horizons=_within(grid, "horizons", self.overrides["horizons"]),
+        return dict(envs=within(grid, "envs", self.overrides["envs"]),
+                    horizons=within(grid, "horizons", self.overrides["horizons"]),
                     seeds=self.overrides["seeds"])
 
     def runs(self, grid_name: str, **overrides):

@@ -184,7 +184,7 @@ BUDGETS: dict[str, BudgetSpec] = {
     ),
     # A CPU machine: the small envs at paper scale, the large ones shortened; fewer seeds.
     "quick": BudgetSpec(
-        "quick", seeds=5, eval_envs=16,
+        "quick", seeds=3, eval_envs=16,
         steps_cap={"cartpole_swingup": 50_000, "hopper": 100_000, "walker2d": 100_000,
                    "halfcheetah": 100_000, "breakout": 500_000, "freeway": 500_000,
                    "asterix": 500_000, "space_invaders": 500_000},

@@ -1,23 +1,59 @@
 """What a run costs on this machine: measured segments of the real program, and a fitted model.
 
-A run's wall time is its compile plus its start (init, warm-up, a learned model's pre-training)
-plus ``num_intervals`` log intervals. :func:`measure` times exactly these pieces of the real
-compiled program of a config: the compile, the start, and the first log intervals. From them a
-:class:`Rate` per config kind (env, agent, method, horizon, particles, target analysis) gives
-seconds per seed-transition; :class:`CostTable` holds the measured rates, committed as
-``book/measured/costs.json``, and :meth:`CostTable.estimate` turns them into an
-:class:`Estimate` of any config: measured kinds directly, other horizons by a line in
-``horizon * particles`` fitted to the measured ones of the same (env, agent, method).
+A run's wall time is its compile, its start (init, warm-up, a learned model's pre-training) and
+``num_intervals`` log intervals, each ``steps_per_interval`` vectorised env steps with their
+updates followed by an evaluation. :func:`measure` times these pieces of a config's own compiled
+program: :meth:`Train.compile`, ``start``, and ``advance`` with its scan cut to at most
+:data:`SEGMENT_STEPS` env steps (the same step body; a whole interval of a long run would take
+minutes), plus the evaluation alone. The answer, a :class:`Probe`, gives the seconds of one
+vectorised env step with its updates (``step_s``), of one evaluation (``eval_s``) and of the
+start; :class:`CostTable` keeps the probes of a machine (committed as
+``book/measured/costs.json``) and estimates any config from them:
 
-Interface used by the sweep and the book (implemented below):
+* a config whose kind (env, agent, method, horizon, particles, target analysis) was probed:
+  its own probe, scaled to its schedule (``start_s + num_intervals * (steps_per_interval *
+  step_s + eval_s)``) and linearly to its seed count;
+* another horizon or particle count of a probed family (env, agent, method, target analysis):
+  ``step_s`` and the compile on a line in ``horizon * particles`` through the family's probes
+  with H > 0 (the target's cost grows with the model steps it takes); the start and the
+  evaluation from the family's nearest probe.
 
-``estimate(config, table=None) -> Estimate | None``
-    ``None`` when neither a measured rate nor a fit covers the config.
+``python -m dimreturn.costs measure --budget quick`` probes what the table lacks (a family's
+smallest and largest horizon, each env's plain agent); ``report`` writes ``costs.md``: the
+probes, the estimate of every config of the budget, and the estimates checked against whole
+runs in a results store (their recorded compile and run seconds), with the error.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import argparse
+import json
+import math
+import multiprocessing
+import multiprocessing.connection
+import os
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from dimreturn.config import BUDGET_NAMES, Config
+
+#: Env steps of a timed segment at most (an InvertedPendulum quick interval is ~190 steps, a
+#: MinAtar one ~10,000 frames).
+SEGMENT_STEPS = {"brax": 200, "minatar": 1_000}
+#: Timed segments per probe; the first is left out of ``step_s`` (first-call costs).
+SEGMENTS = 3
+
+
+def default_table_path() -> Path:
+    """``$DIMRETURN_COSTS`` or ``book/measured/costs.json`` of the repository holding this package."""
+    if os.environ.get("DIMRETURN_COSTS"):
+        return Path(os.environ["DIMRETURN_COSTS"])
+    return Path(__file__).resolve().parents[2] / "book" / "measured" / "costs.json"
 
 
 @dataclass(frozen=True)
@@ -31,3 +67,344 @@ class Estimate:
     @property
     def total_s(self) -> float:
         return self.compile_s + self.run_s
+
+
+def family(config: Config) -> tuple:
+    """What shares one cost line: env, agent, method and whether the run measures Q3 targets."""
+    return (config.env, config.agent, config.method, config.target_analysis is not None)
+
+
+def kind(config: Config) -> tuple:
+    """What one probe stands for: the family, the horizon and the particles."""
+    return family(config) + (config.horizon, config.particles)
+
+
+@dataclass
+class Probe:
+    """The timed pieces of one config's program (all its seeds, this machine)."""
+
+    key: str
+    config: dict  # Config.to_dict()
+    compile_s: float  # Train.compile: start and advance
+    start_s: float  # init + warm-up (+ pre-training)
+    segment_steps: int  # vectorised env steps of a timed segment
+    segment_s: list[float]  # each timed segment of advance, evaluation included
+    eval_s: float  # one evaluation alone (median)
+    step_s: float  # one vectorised env step with its updates: median segment less eval, per step
+    machine: dict = field(default_factory=dict)  # cpu, cores, load before, code, date
+
+    @property
+    def cfg(self) -> Config:
+        return Config.from_dict(self.config)
+
+
+def _machine() -> dict:
+    from dimreturn import provenance
+
+    git = provenance.git_state()
+    return dict(cpu=provenance.cpu_model(), cores=os.cpu_count(), load_before=os.getloadavg()[0],
+                code=git["commit"], dirty=git["dirty"],
+                date=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+
+
+def measure(config: Config, segments: int = SEGMENTS) -> Probe:
+    """Time ``config``'s compile, start, ``segments`` cut intervals and one evaluation alone."""
+    import dataclasses
+
+    import jax
+
+    from dimreturn.train import Train
+
+    machine = _machine()
+    train = Train(config)
+    real = train.schedule
+    steps = min(real.steps_per_interval, SEGMENT_STEPS[config.preset.family])
+    train.schedule = dataclasses.replace(real, steps_per_interval=steps)
+    keys = train.keys()
+    t0 = time.perf_counter()
+    start, advance = train.compile(keys)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rs = jax.block_until_ready(start(keys))
+    start_s = time.perf_counter() - t0
+    evaluate = jax.jit(train._over_seeds(lambda pair: train.evaluate(*pair)))
+    eval_keys = jax.random.split(jax.random.PRNGKey(1), config.seeds)
+    jax.block_until_ready(evaluate((rs, eval_keys)))  # compile (not counted: the run's compile has it)
+    segment_s, eval_times = [], []
+    for _ in range(segments):
+        t0 = time.perf_counter()
+        rs, metrics = advance(rs)
+        jax.block_until_ready(metrics)
+        segment_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        jax.block_until_ready(evaluate((rs, eval_keys)))
+        eval_times.append(time.perf_counter() - t0)
+    eval_s = statistics.median(eval_times)
+    counted = segment_s[1:] or segment_s
+    step_s = max(statistics.median(counted) - eval_s, 0.0) / steps
+    return Probe(config.key, config.to_dict(), compile_s, start_s, steps, segment_s, eval_s, step_s, machine)
+
+
+# ----- the table -----------------------------------------------------------------------------------
+class CostTable:
+    """The probes of one machine, and estimates of any config from them."""
+
+    def __init__(self, probes: Iterable[Probe] = ()):
+        self.probes: dict[str, Probe] = {p.key: p for p in probes}
+
+    @classmethod
+    def load(cls, path: str | os.PathLike | None = None) -> "CostTable":
+        path = Path(path) if path else default_table_path()
+        if not path.is_file():
+            return cls()
+        return cls(Probe(**p) for p in json.loads(path.read_text())["probes"])
+
+    def save(self, path: str | os.PathLike | None = None) -> Path:
+        path = Path(path) if path else default_table_path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probes = sorted(self.probes.values(), key=lambda p: (kind(p.cfg)[:3], p.cfg.horizon, p.cfg.particles))
+        text = json.dumps(dict(probes=[asdict(p) for p in probes]), indent=1, sort_keys=True) + "\n"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+        return path
+
+    def add(self, probe: Probe) -> None:
+        self.probes[probe.key] = probe
+
+    def _by_kind(self) -> dict[tuple, Probe]:
+        return {kind(p.cfg): p for p in self.probes.values()}
+
+    def estimate(self, config: Config) -> Estimate | None:
+        """``config``'s compile and run seconds on the table's machine, or None (no probe of its family)."""
+        exact = self._by_kind().get(kind(config))
+        if exact is not None:
+            return Estimate(exact.compile_s, _run_s(config, exact, exact.step_s), "measured")
+        fam = [p for p in self.probes.values() if family(p.cfg) == family(config)]
+        if not fam:
+            return None
+        x = config.horizon * config.particles
+        nearest = min(fam, key=lambda p: abs(p.cfg.horizon * p.cfg.particles - x))
+        expanded = [p for p in fam if p.cfg.horizon > 0]
+        step_s = _line([(p.cfg.horizon * p.cfg.particles, p.step_s / _seed_scale(p.cfg, nearest.cfg))
+                        for p in expanded], x) if len(expanded) >= 2 and x > 0 else None
+        compile_s = _line([(p.cfg.horizon * p.cfg.particles, p.compile_s) for p in expanded], x) \
+            if len(expanded) >= 2 and x > 0 else nearest.compile_s
+        if step_s is None:
+            return None  # one probe gives no line
+        return Estimate(compile_s, _run_s(config, nearest, step_s), "fitted")
+
+    def check(self, runs: Sequence[tuple[Config, float, float]]) -> list[dict]:
+        """Estimates against whole runs ``(config, compile_s, run_s)``: one row each, with the error."""
+        rows = []
+        for config, compile_s, run_s in runs:
+            est = self.estimate(config)
+            if est is None:
+                continue
+            rows.append(dict(key=config.key, name=_name(config), source=est.source,
+                             compile_est=est.compile_s, compile=compile_s, run_est=est.run_s, run=run_s,
+                             error=(est.total_s - (compile_s + run_s)) / (compile_s + run_s)))
+        return rows
+
+
+def _seed_scale(config: Config, probe_config: Config) -> float:
+    """Cost of ``config``'s seeds over the probe's: linear (the seeds are vmapped on one core)."""
+    return config.seeds / probe_config.seeds
+
+
+def _run_s(config: Config, probe: Probe, step_s_at_probe_seeds: float) -> float:
+    from dimreturn.train import schedule
+
+    sch = schedule(config)
+    scale = _seed_scale(config, probe.cfg)
+    start = probe.start_s * scale * (sch.warmup_steps / max(schedule(probe.cfg).warmup_steps, 1))
+    return start + sch.num_intervals * scale * (sch.steps_per_interval * step_s_at_probe_seeds + probe.eval_s)
+
+
+def _line(points: Sequence[tuple[float, float]], x: float) -> float:
+    """Least-squares line through ``points`` at ``x`` (never below the smallest point's value / 2)."""
+    xs, ys = zip(*points)
+    mx, my = statistics.fmean(xs), statistics.fmean(ys)
+    sxx = sum((a - mx) ** 2 for a in xs)
+    slope = sum((a - mx) * (b - my) for a, b in zip(xs, ys)) / sxx if sxx else 0.0
+    return max(my + slope * (x - mx), min(ys) / 2)
+
+
+_DEFAULT: CostTable | None = None
+
+
+def estimate(config: Config, table: CostTable | None = None) -> Estimate | None:
+    """``config``'s estimated cost from ``table`` (default: the committed one); None if it has no probe for it."""
+    global _DEFAULT
+    if table is None:
+        if _DEFAULT is None:
+            _DEFAULT = CostTable.load()
+        table = _DEFAULT
+    return table.estimate(config)
+
+
+# ----- which configs to probe ----------------------------------------------------------------------
+def budget_configs(budget: str) -> list[Config]:
+    """Every distinct config of every grid at ``budget``."""
+    from dimreturn.grids import GRIDS
+
+    return list({c.key: c for g in GRIDS.values() for c in g.configs(budget)}.values())
+
+
+def probe_set(configs: Sequence[Config]) -> list[Config]:
+    """The configs to time so that every one of ``configs`` is estimated: each family's smallest and
+    largest H > 0 (a line through them), and every H = 0 run. Ordered cheap first."""
+    chosen: dict[str, Config] = {}
+    families: dict[tuple, list[Config]] = {}
+    for c in configs:
+        if c.horizon == 0:
+            chosen[c.key] = c
+        else:
+            families.setdefault(family(c), []).append(c)
+    for members in families.values():
+        by_x = sorted(members, key=lambda c: c.horizon * c.particles)
+        for c in (by_x[0], by_x[-1]):
+            chosen[c.key] = c
+    return sorted(chosen.values(), key=lambda c: (c.discrete, c.horizon * c.particles, c.env, c.method))
+
+
+def _name(c: Config) -> str:
+    from dimreturn.sweep import describe
+
+    return describe(c)
+
+
+# ----- command line -------------------------------------------------------------------------------
+def _probe_worker(config_dict: dict, send) -> None:
+    from dimreturn.compile_cache import enable_compilation_cache
+
+    try:
+        enable_compilation_cache()
+        send.send(("ok", asdict(measure(Config.from_dict(config_dict)))))
+    except Exception as error:  # reported, the other probes go on
+        send.send(("error", f"{type(error).__name__}: {error}"))
+    send.close()
+
+
+def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | None = None) -> CostTable:
+    """Probe (``jobs`` at a time, each in its own process) what the table lacks for ``budget``."""
+    from tqdm.auto import tqdm
+
+    table = CostTable.load(table_path)
+    have = set(table._by_kind())
+    todo = [c for c in probe_set(budget_configs(budget)) if kind(c) not in have][:limit]
+    context = multiprocessing.get_context("spawn")
+    running: dict = {}
+    with tqdm(total=len(todo), desc=f"cost probes @ {budget}", unit="probe") as bar:
+        while todo or running:
+            while todo and len(running) < jobs:
+                c = todo.pop(0)
+                receive, send = context.Pipe(duplex=False)
+                proc = context.Process(target=_probe_worker, args=(c.to_dict(), send), daemon=True)
+                proc.start()
+                send.close()
+                running[proc.sentinel] = (proc, receive, c)
+            for sentinel in multiprocessing.connection.wait(list(running)):
+                proc, receive, c = running.pop(sentinel)
+                answer = receive.recv() if receive.poll() else ("error", f"exit code {proc.exitcode}")
+                proc.join()
+                if answer[0] == "ok":
+                    table = CostTable.load(table_path)  # another measure may have written meanwhile
+                    table.add(Probe(**answer[1]))
+                    table.save(table_path)
+                    bar.write(f"probed {_name(c)}: compile {answer[1]['compile_s']:.0f} s, "
+                              f"step {answer[1]['step_s'] * 1e3:.1f} ms, eval {answer[1]['eval_s']:.2f} s")
+                else:
+                    bar.write(f"FAILED {_name(c)}: {answer[1]}")
+                bar.update()
+    return CostTable.load(table_path)
+
+
+def stored_runs(results: str | os.PathLike, budget: str) -> list[tuple[Config, float, float]]:
+    """``(config, compile_s, run_s)`` of every valid record of ``budget`` in a results store."""
+    from dimreturn.store import Store
+
+    store = Store(results)
+    runs = []
+    for c in budget_configs(budget):
+        if store.has(c):
+            prov = store.provenance(c)
+            runs.append((c, float(prov["compile_s"]), float(prov["run_s"])))
+    return runs
+
+
+def plan_hours(configs: Sequence[Config], table: CostTable, jobs: int) -> tuple[float, float, list[Config]]:
+    """(job-hours, wall hours on ``jobs`` slots longest first, configs without an estimate)."""
+    known = [(table.estimate(c), c) for c in configs]
+    unknown = [c for e, c in known if e is None]
+    totals = sorted((e.total_s for e, _ in known if e is not None), reverse=True)
+    slots = [0.0] * jobs
+    for t in totals:
+        slots[slots.index(min(slots))] += t
+    return sum(totals) / 3600, max(slots, default=0.0) / 3600, unknown
+
+
+def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> str:
+    """Markdown: the probes, every config's estimate at ``budget``, and the check against whole runs."""
+    probes = sorted(table.probes.values(), key=lambda p: (kind(p.cfg)[:3], p.cfg.horizon, p.cfg.particles))
+    machines = sorted({f"{p.machine.get('cpu')} ({p.machine.get('cores')} cores)" for p in probes})
+    codes = sorted({str(p.machine.get("code"))[:7] for p in probes})
+    lines = [f"Probes timed on {', '.join(machines)}; code {', '.join(codes)}; "
+             f"`python -m dimreturn.costs measure --budget {budget}` adds what is missing, "
+             f"`python -m dimreturn.costs report --budget {budget} --results results` writes this page.", "",
+             "| run | seeds | compile s | start s | ms per env step (all seeds) | ms per seed-transition | eval s |",
+             "|---|---|---|---|---|---|---|"]
+    for p in probes:
+        c = p.cfg
+        lines.append(f"| {_name(c)} | {c.seeds} | {p.compile_s:.0f} | {p.start_s:.1f} | {p.step_s * 1e3:.1f} "
+                     f"| {p.step_s * 1e3 / (c.seeds * c.num_envs):.2f} | {p.eval_s:.2f} |")
+    configs = budget_configs(budget)
+    job_h, wall1, unknown = plan_hours(configs, table, 1)
+    _, wall2, _ = plan_hours(configs, table, 2)
+    lines += ["", f"**{budget}: {len(configs)} runs, {job_h:.1f} job-hours estimated** (wall: {wall1:.1f} h on one "
+              f"job, {wall2:.1f} h on two){'; no estimate for ' + str(len(unknown)) if unknown else ''}.", "",
+              "| run | estimate | compile s | run s | hours |", "|---|---|---|---|---|"]
+    for c in sorted(configs, key=lambda c: -(table.estimate(c).total_s if table.estimate(c) else 0)):
+        e = table.estimate(c)
+        if e is None:
+            lines.append(f"| {_name(c)} | none | | | |")
+        else:
+            lines.append(f"| {_name(c)} | {e.source} | {e.compile_s:.0f} | {e.run_s:.0f} | {e.total_s / 3600:.2f} |")
+    if results is not None:
+        rows = table.check(stored_runs(results, budget))
+        if rows:
+            errors = [abs(r["error"]) for r in rows]
+            lines += ["", f"Estimates against {len(rows)} whole runs of `{results}` (compile + run): median absolute "
+                      f"error {statistics.median(errors):.0%}, largest {max(errors):.0%}.", "",
+                      "| run | estimate | estimated s | measured s | error |", "|---|---|---|---|---|"]
+            for r in rows:
+                lines.append(f"| {r['name']} | {r['source']} | {r['compile_est'] + r['run_est']:.0f} "
+                             f"| {r['compile'] + r['run']:.0f} | {r['error']:+.0%} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m dimreturn.costs", description=__doc__.splitlines()[0])
+    parser.add_argument("mode", choices=("measure", "report"))
+    parser.add_argument("--budget", choices=BUDGET_NAMES, default="quick")
+    parser.add_argument("--table", default=None, help="cost table (default: book/measured/costs.json)")
+    parser.add_argument("--jobs", type=int, default=1, help="probes at a time (measure)")
+    parser.add_argument("--limit", type=int, default=None, help="at most this many probes (measure)")
+    parser.add_argument("--results", default=None, help="results store whose whole runs check the estimates (report)")
+    args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs {args.jobs}: allowed: an integer >= 1")
+    path = Path(args.table) if args.table else default_table_path()
+    if args.mode == "measure":
+        measure_missing(args.budget, path, args.jobs, args.limit)
+        return 0
+    text = report(args.budget, CostTable.load(path), args.results)
+    out = path.with_suffix(".md")
+    out.write_text(text)
+    print(text)
+    print(f"written: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -37,12 +37,24 @@ DQN_METHODS = ("ce-oracle", "retrace")
 
 @dataclass(frozen=True)
 class Scope:
-    """What a budget keeps of a grid; ``None`` keeps the whole axis."""
+    """What a budget keeps of a grid; ``None`` keeps the whole axis.
+
+    ``cells``, where given, names per env the methods it runs and the horizons of each (an env
+    or a method it does not list is not run): the budget keeps the cells of a figure that show
+    its finding, not a rectangle of the paper's grid.
+    """
 
     envs: tuple[str, ...] | None = None
     horizons: tuple[int, ...] | None = None
     gammas: tuple[float, ...] | None = None
     particles: int | None = None  # at most this many particles per target
+    cells: Mapping[str, Mapping[str, tuple[int, ...]]] | None = None
+
+    def horizons_of(self, env: str, method: str, full: tuple[int, ...]) -> tuple[int, ...]:
+        """The horizons this scope keeps for ``method`` on ``env`` (``full``: the grid's)."""
+        if self.cells is not None:
+            return tuple(h for h in full if h in self.cells.get(env, {}).get(method, ()))
+        return full if self.horizons is None else tuple(h for h in full if h in self.horizons)
 
 
 @dataclass(frozen=True)
@@ -81,6 +93,9 @@ class Grid:
     particles: Mapping[str, int] = field(default_factory=dict)
     scopes: Mapping[str, Scope] = field(default_factory=dict)
     target_analysis: bool = False
+    #: A grid that is the union of other grids (``gradients``: every SAC and DDPG run) names
+    #: them; it resolves to their configs at every budget, so it can never drift from them.
+    union: tuple["Grid", ...] = ()
 
     def resolve(self, budget: str, *, envs: Iterable[str] | None = None,
                 horizons: Iterable[int] | None = None, methods: Iterable[str] | None = None,
@@ -93,13 +108,32 @@ class Grid:
         """
         if budget not in BUDGET_NAMES:
             self._reject("budget", budget, BUDGET_NAMES)
+        if self.union:
+            return self._resolve_union(budget, envs=envs, horizons=horizons, methods=methods, gammas=gammas,
+                                       seeds=seeds)
         scope = self.scopes.get(budget, Scope())
-        envs = self._choose("envs", envs, self.envs, scope.envs)
-        horizons = self._choose("horizons", horizons, self.horizons, scope.horizons)
-        methods = self._choose("methods", methods, self.methods, None)
+        in_cells = None if scope.cells is None else tuple(e for e in self.envs if e in scope.cells)
+        envs = self._choose("envs", envs, self.envs, scope.envs if in_cells is None else in_cells)
+        horizon_override = None if horizons is None else self._choose("horizons", horizons, self.horizons, None)
+        method_override = None if methods is None else self._choose("methods", methods, self.methods, None)
         gammas = self._choose("gammas", gammas, self.gammas, scope.gammas)
         if seeds is not None and (isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1):
             raise ValueError(f"grid '{self.name}': seeds = {seeds!r} is not allowed; allowed: an integer >= 1")
+
+        # The cells: per env, the horizons of each method (an override replaces the budget's choice).
+        cells: dict[str, dict[str, tuple[int, ...]]] = {}
+        for env in envs:
+            listed = scope.cells is not None and env in scope.cells
+            for method in method_override or self.methods:
+                if listed and method_override is None and method not in scope.cells[env]:
+                    continue
+                kept = (horizon_override if horizon_override is not None
+                        else scope.horizons_of(env, method, self.horizons) if listed or scope.cells is None
+                        else self.horizons)
+                if kept:
+                    cells.setdefault(env, {})[method] = kept
+        methods = tuple(m for m in self.methods if any(m in per_env for per_env in cells.values()))
+        horizons = tuple(h for h in self.horizons if any(h in hs for per_env in cells.values() for hs in per_env.values()))
 
         analysis = TargetAnalysis.for_budget(budget) if self.target_analysis else None
         configs: dict[str, Config] = {}
@@ -107,16 +141,33 @@ class Grid:
             for env in envs:
                 for gamma in gammas:
                     for horizon in horizons:
-                        for method in methods:
+                        for method, kept in cells.get(env, {}).items():
+                            if horizon not in kept:
+                                continue
                             expansion, model = METHODS[method]
                             c = Config(env=env, agent=agent, expansion=expansion if horizon else "none",
                                        model=model, horizon=horizon,
                                        particles=self.particles_at(budget).get(method, 1) if horizon else 1,
                                        gamma=gamma, seeds=seeds, budget=budget, target_analysis=analysis)
                             configs.setdefault(c.key, c)
-        resolved = dict(envs=envs, methods=methods, horizons=horizons, gammas=gammas)
+        resolved = dict(envs=envs, methods=methods, horizons=horizons, gammas=gammas, cells=cells)
         return Resolved(self, budget, envs, methods, horizons, gammas, seeds, tuple(configs.values()),
                         tuple(self._dropped(budget, resolved, seeds, tuple(configs.values()))))
+
+    def _resolve_union(self, budget: str, **overrides) -> Resolved:
+        """The configs of every grid of :attr:`union`, each resolved with the overrides it has axes for."""
+        parts = []
+        for part in self.union:
+            chosen = {axis: within(part, axis, v) if axis != "seeds" else v for axis, v in overrides.items()}
+            for axis, value in overrides.items():  # a value no part has is still an error
+                if value is not None and axis != "seeds":
+                    self._choose(axis, value, getattr(self, axis), None)
+            parts.append(part.resolve(budget, **chosen))
+        configs = tuple({c.key: c for r in parts for c in r.configs}.values())
+        union = lambda axis, full: tuple(v for v in full if any(v in getattr(r, axis) for r in parts))  # noqa: E731
+        return Resolved(self, budget, union("envs", self.envs), union("methods", self.methods),
+                        union("horizons", self.horizons), union("gammas", self.gammas), overrides.get("seeds"),
+                        configs, tuple(dict.fromkeys(line for r in parts for line in r.dropped)))
 
     def particles_at(self, budget: str) -> dict[str, int]:
         """Particles per target for each method with more than one, at ``budget`` (its scope's cap)."""
@@ -157,6 +208,17 @@ class Grid:
             if gone:
                 lines.append(f"{self.name} at {budget}: {axis} {', '.join(map(str, gone))} "
                              f"left out (the paper has {', '.join(map(str, full))})")
+        # Within the kept axes: the methods an env does not run, the horizons a method does not.
+        for env, per_method in kept["cells"].items():
+            absent = [m for m in kept["methods"] if m not in per_method]
+            if absent:
+                lines.append(f"{self.name} at {budget}: on {env} only {', '.join(per_method)} "
+                             f"({', '.join(absent)} left out)")
+            for method, hs in per_method.items():
+                gone = [h for h in kept["horizons"] if h not in hs]
+                if gone:
+                    lines.append(f"{self.name} at {budget}: on {env}, {method} runs H {', '.join(map(str, hs))} "
+                                 f"({', '.join(map(str, gone))} left out)")
         if self.particles_at(budget) != dict(self.particles) and any(kept["horizons"]):
             here = ", ".join(f"{n} for {m}" for m, n in self.particles_at(budget).items() if m in kept["methods"])
             paper = ", ".join(f"{n} for {m}" for m, n in self.particles.items() if m in kept["methods"])
@@ -179,54 +241,81 @@ class Grid:
 SMOKE_HORIZONS = (0, 3)
 #: quick: the horizons a CPU affords at (near) paper scale on the small envs.
 QUICK_HORIZONS = (0, 1, 3, 5)
+#: quick: the MinAtar games and the particles per target the cost model affords.
+QUICK_DQN_ENVS = ("breakout",)
+QUICK_PARTICLES = 5
+#: quick: one horizon past 5 for the methods whose plateau the paper shows there (fig:sac_mve_ivg_retrace).
+QUICK_PLATEAU = (0, 1, 3, 5, 10)
+
+# The quick budget's cells: what a 2-core CPU affords (the cost model, book/measured/costs.md),
+# ordered by what the paper's findings need; the budgets page lists them with their hours.
+_QUICK_SAC = {
+    "inverted_pendulum": {"ce-oracle": QUICK_PLATEAU, "ce-ensemble": QUICK_HORIZONS, "retrace": QUICK_PLATEAU,
+                          "ae-oracle": QUICK_HORIZONS, "ae-ensemble": QUICK_HORIZONS},
+    "cartpole_swingup": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS},
+}
+_QUICK_DDPG = {"inverted_pendulum": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS}}
 
 
-def _continuous_scopes() -> dict[str, Scope]:
-    # smoke: every method's code path on the smallest env; quick: the two small envs a CPU
-    # trains at (near) paper scale.
-    return {
-        "smoke": Scope(envs=("inverted_pendulum",), horizons=SMOKE_HORIZONS),
-        "quick": Scope(envs=("inverted_pendulum", "cartpole_swingup"), horizons=QUICK_HORIZONS),
-    }
+def _smoke_scope(**changes) -> Scope:
+    # smoke: every method's code path on the smallest env.
+    return Scope(envs=("inverted_pendulum",), horizons=SMOKE_HORIZONS, **changes)
 
 
 def _grids() -> dict[str, Grid]:
     sac = Grid("sac_main", "fig:sac_mve_ivg_retrace, fig:aggregated_final_performance, "
                "fig:aggregated_learning_speed, tab:computation_times",
                ("sac",), CONTINUOUS_ENVS, CONTINUOUS_METHODS, PAPER_HORIZONS,
-               scopes=_continuous_scopes())
+               scopes={"smoke": _smoke_scope(), "quick": Scope(cells=_QUICK_SAC)})
     ddpg = Grid("ddpg_main", "fig:ddpg_aggregated, fig:ddpg_all", ("ddpg",), CONTINUOUS_ENVS,
-                CONTINUOUS_METHODS, PAPER_HORIZONS, scopes=_continuous_scopes())
+                CONTINUOUS_METHODS, PAPER_HORIZONS,
+                scopes={"smoke": _smoke_scope(), "quick": Scope(cells=_QUICK_DDPG)})
     dqn = Grid("dqn_main", "fig:discrete_aggregated", ("dqn",), DISCRETE_ENVS, DQN_METHODS, DQN_HORIZONS,
                # Breakout steps deterministically; Freeway draws randomness in its step, so the
                # oracle's stored key is exercised too.
                scopes={"smoke": Scope(envs=("breakout", "freeway"), horizons=SMOKE_HORIZONS),
-                       "quick": Scope(envs=("breakout", "freeway"), horizons=QUICK_HORIZONS)})
+                       "quick": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_HORIZONS)})
     # smoke: two particles run the averaging over particles; at 10, actor expansion's backward
-    # pass through the simulator made it the longest run of the book.
+    # pass through the simulator made it the longest run of the book. quick: critic expansion
+    # through the oracle at the horizons where the single-particle runs flatten out.
     particles = Grid("sac_particles", "fig:sac_particles", ("sac",), CONTINUOUS_ENVS,
                      ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble"), PAPER_HORIZONS,
                      particles={"ce-oracle": 30, "ce-ensemble": 30, "ae-oracle": 10, "ae-ensemble": 10},
-                     scopes={**_continuous_scopes(),
-                             "smoke": dataclasses.replace(_continuous_scopes()["smoke"], particles=2)})
+                     scopes={"smoke": _smoke_scope(particles=2),
+                             "quick": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 3, 5)}},
+                                            particles=QUICK_PARTICLES)})
     discount = Grid("discount", "fig:different_discount", ("sac",), ("inverted_pendulum",),
                     ("ce-oracle", "retrace"), PAPER_HORIZONS, gammas=(0.9, 0.95, 0.99),
                     # smoke: the preset's 0.95 (those runs are sac_main's) and one other
                     scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.9, 0.95)),
-                            "quick": Scope(horizons=QUICK_HORIZONS)})
+                            "quick": Scope(horizons=(0, 3, 5))})
     # Q3: plain SAC (H = 0) runs that measure the H-step target distributions, for every H of
     # the analysis, at each checkpoint inside the training program.
     targets = Grid("target_analysis", "fig:sac_h_target_wasserstein", ("sac",), CONTINUOUS_ENVS,
-                   ("ce-oracle",), (0,), scopes=_continuous_scopes(), target_analysis=True)
+                   ("ce-oracle",), (0,), scopes={"smoke": _smoke_scope(), "quick": Scope(envs=("inverted_pendulum",))},
+                   target_analysis=True)
     # Gradient statistics are logged by every SAC and DDPG run: the union of both main grids.
     gradients = Grid("gradients", "fig:expansion_selected_grads, fig:critic_grads_all, "
                      "fig:actor_grads_all, fig:*_grads_all_ddpg", ("sac", "ddpg"), CONTINUOUS_ENVS,
-                     CONTINUOUS_METHODS, PAPER_HORIZONS, scopes=_continuous_scopes())
+                     CONTINUOUS_METHODS, PAPER_HORIZONS, union=(sac, ddpg))
     return {g.name: g for g in (sac, dqn, ddpg, particles, discount, targets, gradients)}
 
 
 #: Every named grid, by name.
 GRIDS: dict[str, Grid] = _grids()
+
+
+def within(grid: Grid, axis: str, values):
+    """An override narrowed to the values ``grid`` has on ``axis`` (None stays None), so that one
+    override (a notebook's ``envs`` parameter) applies to each grid of a page."""
+    if values is None:
+        return None
+    values = [values] if isinstance(values, (str, int, float)) else list(values)
+    full = getattr(grid, axis)
+    kept = [v for v in values if v in full]
+    if not kept:
+        raise ValueError(f"grid '{grid.name}' has none of the {axis} {values}; it has {', '.join(map(str, full))}")
+    return kept
 
 
 def get_grid(grid: str | Grid) -> Grid:
