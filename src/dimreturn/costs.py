@@ -14,9 +14,10 @@ start; :class:`CostTable` keeps the probes of a machine (committed as
   its own probe, scaled to its schedule (``start_s + num_intervals * (steps_per_interval *
   step_s + eval_s)``) and linearly to its seed count;
 * another horizon or particle count of a probed family (env, agent, method, target analysis):
-  ``step_s`` and the compile on a line in ``horizon * particles`` through the family's probes
-  with H > 0 (the target's cost grows with the model steps it takes); the start and the
-  evaluation from the family's nearest probe.
+  ``step_s`` and the compile on a line in the horizon through the family's probes with H > 0
+  (the target's cost grows with the model steps it takes); the start and the evaluation from
+  the family's nearest probe. Particles are part of the family: they are vmapped, so their
+  cost is not proportional to their number.
 
 ``python -m dimreturn.costs measure --budget quick`` probes what the table lacks (a family's
 smallest and largest horizon, each env's plain agent); ``report`` writes ``costs.md``: the
@@ -70,13 +71,14 @@ class Estimate:
 
 
 def family(config: Config) -> tuple:
-    """What shares one cost line: env, agent, method and whether the run measures Q3 targets."""
-    return (config.env, config.agent, config.method, config.target_analysis is not None)
+    """What shares one cost line over the horizon: env, agent, method, particles, and whether the
+    run measures Q3 targets (the discount and the seed count change no program's cost per seed)."""
+    return (config.env, config.agent, config.method, config.particles, config.target_analysis is not None)
 
 
 def kind(config: Config) -> tuple:
-    """What one probe stands for: the family, the horizon and the particles."""
-    return family(config) + (config.horizon, config.particles)
+    """What one probe stands for: the family and the horizon."""
+    return family(config) + (config.horizon,)
 
 
 @dataclass
@@ -192,6 +194,8 @@ class CostTable:
             if len(expanded) >= 2 and x > 0 else nearest.compile_s
         if step_s is None:
             return None  # one probe gives no line
+        step_s = _line([(p.cfg.horizon, p.step_s / _seed_scale(p.cfg, nearest.cfg)) for p in expanded], x)
+        compile_s = _line([(p.cfg.horizon, p.compile_s) for p in expanded], x)
         return Estimate(compile_s, _run_s(config, nearest, step_s), "fitted")
 
     def check(self, runs: Sequence[tuple[Config, float, float]]) -> list[dict]:
@@ -254,17 +258,17 @@ def budget_configs(budget: str) -> list[Config]:
 def probe_set(configs: Sequence[Config]) -> list[Config]:
     """The configs to time so that every one of ``configs`` is estimated: each family's smallest and
     largest H > 0 (a line through them), and every H = 0 run. Ordered cheap first."""
-    chosen: dict[str, Config] = {}
+    chosen: dict[tuple, Config] = {}
     families: dict[tuple, list[Config]] = {}
     for c in configs:
         if c.horizon == 0:
-            chosen[c.key] = c
+            chosen.setdefault(kind(c), c)
         else:
             families.setdefault(family(c), []).append(c)
     for members in families.values():
-        by_x = sorted(members, key=lambda c: c.horizon * c.particles)
-        for c in (by_x[0], by_x[-1]):
-            chosen[c.key] = c
+        by_h = sorted(members, key=lambda c: c.horizon)
+        for c in (by_h[0], by_h[-1]):
+            chosen.setdefault(kind(c), c)
     return sorted(chosen.values(), key=lambda c: (c.discrete, c.horizon * c.particles, c.env, c.method))
 
 
