@@ -10,19 +10,20 @@ def keys(configs):
     return {c.key for c in configs}
 
 
-# Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0).
+# Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0);
+# quick keeps cells: SAC on IP 5 methods at H 1, 3, 5 and H 10 for two of them, on Cartpole 2 at 1, 3, 5.
 EXPECTED = {
-    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): 2 * (1 + 5 * 3),
+    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 5 * 3 + 2) + (1 + 2 * 3),
     ("sac_main", "smoke"): 1 * (1 + 5 * 1),
-    ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 32, ("ddpg_main", "smoke"): 6,
-    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 2 * (1 + 2 * 3),
+    ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 3, ("ddpg_main", "smoke"): 6,
+    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 1 * (1 + 2 * 3),
     ("dqn_main", "smoke"): 2 * (1 + 2 * 1),
-    ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 2 * (1 + 4 * 3),
+    ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 1 + 1 * 2,
     ("sac_particles", "smoke"): 1 + 4 * 1,
-    ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 3),
+    ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 2),
     ("discount", "smoke"): 2 * (1 + 2 * 1),
-    ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 2, ("target_analysis", "smoke"): 1,
-    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 2 * 32, ("gradients", "smoke"): 2 * 6,
+    ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
+    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 25 + 7, ("gradients", "smoke"): 2 * 6,
 }
 
 
@@ -66,11 +67,14 @@ def test_dqn_main_is_minatar_with_ce_oracle_and_retrace():
 
 
 def test_particles_per_method():
-    for budget in ("paper", "quick"):
-        for c in GRIDS["sac_particles"].configs(budget):
-            expected = {"critic": 30, "actor": 10, "none": 1}[c.expansion]
-            assert c.particles == expected, (budget, c.method)
-        assert not any("particles per target" in line for line in GRIDS["sac_particles"].dropped(budget))
+    for c in GRIDS["sac_particles"].configs("paper"):
+        expected = {"critic": 30, "actor": 10, "none": 1}[c.expansion]
+        assert c.particles == expected, c.method
+    assert not any("particles per target" in line for line in GRIDS["sac_particles"].dropped("paper"))
+    quick = GRIDS["sac_particles"].resolve("quick")
+    assert [(c.method, c.horizon, c.particles) for c in quick.configs] == [
+        ("sac", 0, 1), ("sac-ce-oracle", 3, 5), ("sac-ce-oracle", 5, 5)]
+    assert "sac_particles at quick: particles per target 5 for ce-oracle (the paper has 30 for ce-oracle)" in quick.dropped
 
 
 def test_smoke_caps_the_particles_and_says_so():
@@ -95,9 +99,29 @@ def test_discount_grid_gammas_and_shared_points():
     assert keys(c for c in smoke if c.gamma == 0.95) <= keys(GRIDS["sac_main"].configs("smoke"))
 
 
-def test_shared_grids_reuse_records():
-    sac, ddpg = keys(GRIDS["sac_main"].configs("paper")), keys(GRIDS["ddpg_main"].configs("paper"))
-    assert keys(GRIDS["gradients"].configs("paper")) == sac | ddpg
+@pytest.mark.parametrize("budget", ["smoke", "quick", "paper"])
+def test_shared_grids_reuse_records(budget):
+    sac, ddpg = keys(GRIDS["sac_main"].configs(budget)), keys(GRIDS["ddpg_main"].configs(budget))
+    assert keys(GRIDS["gradients"].configs(budget)) == sac | ddpg
+    assert keys(GRIDS["gradients"].configs(budget, envs=["inverted_pendulum"], horizons=[0, 3])) == (
+        keys(GRIDS["sac_main"].configs(budget, envs=["inverted_pendulum"], horizons=[0, 3]))
+        | keys(GRIDS["ddpg_main"].configs(budget, envs=["inverted_pendulum"], horizons=[0, 3])))
+    with pytest.raises(ValueError, match="grid 'gradients': horizons = 2"):
+        GRIDS["gradients"].configs(budget, horizons=[2])
+
+
+def test_quick_cells_are_the_ones_the_findings_need():
+    cells = {(c.env, c.agent, c.method, c.horizon) for c in GRIDS["sac_main"].configs("quick")}
+    ip = {(m, h) for e, a, m, h in cells if e == "inverted_pendulum"}
+    assert {m for m, _ in ip} == {"sac", "sac-ce-oracle", "sac-ce-ensemble", "sac-ae-oracle", "sac-ae-ensemble",
+                                  "sac-retrace"}
+    assert {h for m, h in ip if m in ("sac-ce-oracle", "sac-retrace")} == {1, 3, 5, 10}  # the plateau
+    assert {h for m, h in ip if m == "sac-ae-oracle"} == {1, 3, 5}
+    cartpole = {(m, h) for e, a, m, h in cells if e == "cartpole_swingup"}
+    assert cartpole == {("sac", 0)} | {(m, h) for m in ("sac-ce-oracle", "sac-retrace") for h in (1, 3, 5)}
+    assert {c.seeds for g in GRIDS.values() for c in g.configs("quick")} == {3}
+    discount = GRIDS["discount"].configs("quick")
+    assert {(c.gamma, c.horizon) for c in discount} == {(g, h) for g in (0.9, 0.95, 0.99) for h in (0, 3, 5)}
 
 
 
@@ -116,10 +140,10 @@ def test_smaller_budgets_are_subsets_of_the_paper_grid(name):
     grid = GRIDS[name]
     strip = lambda cs: {(c.env, c.agent, c.method, c.horizon, c.particles, c.gamma) for c in cs}  # noqa: E731
     paper = strip(grid.configs("paper"))
-    assert strip(grid.configs("quick")) <= paper
-    # smoke caps the particles per target (test_smoke_caps_the_particles_and_says_so)
+    # smoke and quick cap the particles per target (test_smoke_caps_the_particles_and_says_so)
     drop_particles = lambda points: {p[:4] + p[5:] for p in points}  # noqa: E731
-    assert drop_particles(strip(grid.configs("smoke"))) <= drop_particles(paper)
+    for budget in ("smoke", "quick"):
+        assert drop_particles(strip(grid.configs(budget))) <= drop_particles(paper)
 
 
 def test_smoke_keeps_every_method_code_path():
@@ -137,8 +161,9 @@ def test_dropped_says_what_a_budget_leaves_out():
     grid = GRIDS["sac_main"]
     assert grid.dropped("paper") == []
     quick = "\n".join(grid.dropped("quick"))
-    for word in ("hopper", "walker2d", "halfcheetah", "horizons 10, 20, 30", "5 seeds", "the paper has 9",
-                 "cartpole_swingup runs 50,000 steps"):
+    for word in ("hopper", "walker2d", "halfcheetah", "horizons 20, 30", "3 seeds", "the paper has 9",
+                 "on cartpole_swingup only ce-oracle, retrace (ce-ensemble, ae-oracle, ae-ensemble left out)",
+                 "on inverted_pendulum, ae-oracle runs H 0, 1, 3, 5 (10 left out)"):
         assert word in quick
     assert "inverted_pendulum, cartpole_swingup, hopper" in quick  # the full axis, for the reader
     assert "envs" not in "\n".join(grid.dropped("quick", envs=list(CONTINUOUS_ENVS)))

@@ -427,18 +427,40 @@ def steps_table():
     return pd.DataFrame(rows).set_index("env")
 
 
-def grid_table(budget: str):
-    """Per named grid at ``budget``: the figures it feeds, its runs, envs and horizons."""
+def grid_table(budget: str, results: str | os.PathLike | None = None):
+    """Per named grid at ``budget``: the figures it feeds, its runs, envs and horizons, and what
+    they cost on the machine of the cost table (:mod:`dimreturn.costs`): the estimated job-hours
+    of all its runs and, with ``results``, how many are stored and the hours they took (compile
+    and run, from their provenance). The last row counts each run once (grids share records)."""
     import pandas as pd
 
+    from dimreturn import costs
     from dimreturn.grids import GRIDS
+    from dimreturn.store import Store
 
-    rows = []
+    store = Store(resolve(results)) if results is not None else None
+
+    def cost(configs) -> dict:
+        ests = [costs.estimate(c) for c in configs]
+        row = {"estimated job-hours": round(sum(e.total_s for e in ests if e) / 3600, 1)
+               if all(ests) else "unknown for " + str(sum(e is None for e in ests))}
+        if store is not None:
+            stored = [c for c in configs if store.has(c)]
+            provs = [store.provenance(c) for c in stored]
+            row["stored"] = f"{len(stored)} of {len(configs)}"
+            row["measured hours"] = round(sum(float(p["compile_s"]) + float(p["run_s"]) for p in provs) / 3600, 1)
+        return row
+
+    rows, every = [], {}
     for name, grid in GRIDS.items():
         r = grid.resolve(budget)
+        every.update({c.key: c for c in r.configs})
         rows.append(dict(grid=name, figures=grid.figure, runs=len(r.configs), envs=", ".join(r.envs),
                          horizons=", ".join(map(str, r.horizons)),
-                         gammas=", ".join("preset" if g is None else f"{g:g}" for g in r.gammas)))
+                         gammas=", ".join("preset" if g is None else f"{g:g}" for g in r.gammas),
+                         **cost(r.configs)))
+    rows.append(dict(grid="all (each run once)", figures="", runs=len(every), envs="", horizons="", gammas="",
+                     **cost(every.values())))
     return pd.DataFrame(rows).set_index("grid")
 
 

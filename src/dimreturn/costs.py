@@ -33,6 +33,7 @@ import math
 import multiprocessing
 import multiprocessing.connection
 import os
+import signal
 import statistics
 import sys
 import time
@@ -299,28 +300,34 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
     todo = [c for c in probe_set(budget_configs(budget)) if kind(c) not in have][:limit]
     context = multiprocessing.get_context("spawn")
     running: dict = {}
-    with tqdm(total=len(todo), desc=f"cost probes @ {budget}", unit="probe") as bar:
-        while todo or running:
-            while todo and len(running) < jobs:
-                c = todo.pop(0)
-                receive, send = context.Pipe(duplex=False)
-                proc = context.Process(target=_probe_worker, args=(c.to_dict(), send), daemon=True)
-                proc.start()
-                send.close()
-                running[proc.sentinel] = (proc, receive, c)
-            for sentinel in multiprocessing.connection.wait(list(running)):
-                proc, receive, c = running.pop(sentinel)
-                answer = receive.recv() if receive.poll() else ("error", f"exit code {proc.exitcode}")
-                proc.join()
-                if answer[0] == "ok":
-                    table = CostTable.load(table_path)  # another measure may have written meanwhile
-                    table.add(Probe(**answer[1]))
-                    table.save(table_path)
-                    bar.write(f"probed {_name(c)}: compile {answer[1]['compile_s']:.0f} s, "
-                              f"step {answer[1]['step_s'] * 1e3:.1f} ms, eval {answer[1]['eval_s']:.2f} s")
-                else:
-                    bar.write(f"FAILED {_name(c)}: {answer[1]}")
-                bar.update()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the finally below ends the probes
+    try:
+        with tqdm(total=len(todo), desc=f"cost probes @ {budget}", unit="probe") as bar:
+            while todo or running:
+                while todo and len(running) < jobs:
+                    c = todo.pop(0)
+                    receive, send = context.Pipe(duplex=False)
+                    proc = context.Process(target=_probe_worker, args=(c.to_dict(), send), daemon=True)
+                    proc.start()
+                    send.close()
+                    running[proc.sentinel] = (proc, receive, c)
+                for sentinel in multiprocessing.connection.wait(list(running)):
+                    proc, receive, c = running.pop(sentinel)
+                    answer = receive.recv() if receive.poll() else ("error", f"exit code {proc.exitcode}")
+                    proc.join()
+                    if answer[0] == "ok":
+                        table = CostTable.load(table_path)  # another measure may have written meanwhile
+                        table.add(Probe(**answer[1]))
+                        table.save(table_path)
+                        bar.write(f"probed {_name(c)}: compile {answer[1]['compile_s']:.0f} s, "
+                                  f"step {answer[1]['step_s'] * 1e3:.1f} ms, eval {answer[1]['eval_s']:.2f} s")
+                    else:
+                        bar.write(f"FAILED {_name(c)}: {answer[1]}")
+                    bar.update()
+    finally:
+        for proc, _, _ in running.values():  # interrupted: no probe outlives the command
+            proc.terminate()
+            proc.join()
     return CostTable.load(table_path)
 
 

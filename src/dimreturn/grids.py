@@ -156,12 +156,12 @@ class Grid:
 
     def _resolve_union(self, budget: str, **overrides) -> Resolved:
         """The configs of every grid of :attr:`union`, each resolved with the overrides it has axes for."""
+        for axis, value in overrides.items():  # a value the union does not have is an error
+            if value is not None and axis != "seeds":
+                self._choose(axis, value, getattr(self, axis), None)
         parts = []
         for part in self.union:
             chosen = {axis: within(part, axis, v) if axis != "seeds" else v for axis, v in overrides.items()}
-            for axis, value in overrides.items():  # a value no part has is still an error
-                if value is not None and axis != "seeds":
-                    self._choose(axis, value, getattr(self, axis), None)
             parts.append(part.resolve(budget, **chosen))
         configs = tuple({c.key: c for r in parts for c in r.configs}.values())
         union = lambda axis, full: tuple(v for v in full if any(v in getattr(r, axis) for r in parts))  # noqa: E731

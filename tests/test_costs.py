@@ -1,0 +1,105 @@
+"""The cost model: estimates from probes of the real program, lines through a family, the check
+against whole runs. The numbers of these tests are made up; what is checked is the arithmetic
+that turns probes into estimates (a timing is never asserted)."""
+
+import dataclasses
+
+import pytest
+
+from dimreturn import costs
+from dimreturn.config import Config
+from dimreturn.costs import CostTable, Probe, estimate, family, kind, probe_set
+from dimreturn.train import schedule
+
+
+def probe(config: Config, step_s: float, compile_s: float = 30.0, start_s: float = 2.0, eval_s: float = 0.5) -> Probe:
+    return Probe(config.key, config.to_dict(), compile_s, start_s, 50, [9.9, 1.0, 1.0], eval_s, step_s)
+
+
+def ce(h: int, **kw) -> Config:
+    return Config("inverted_pendulum", expansion="critic", horizon=h, budget="quick", **kw)
+
+
+def test_a_probed_kind_is_its_probe_scaled_to_the_schedule_and_the_seeds():
+    c = ce(3)
+    table = CostTable([probe(c, step_s=0.04)])
+    sch = schedule(c)
+    est = table.estimate(c)
+    assert est.source == "measured"
+    assert est.compile_s == 30.0
+    assert est.run_s == pytest.approx(2.0 + sch.num_intervals * (sch.steps_per_interval * 0.04 + 0.5))
+    # Another discount and twice the seeds: the same kind, twice the run (seeds are vmapped, linear).
+    six = table.estimate(ce(3, seeds=6, gamma=0.9))
+    assert six.source == "measured" and six.run_s == pytest.approx(2 * est.run_s)
+    # A longer run of the same kind: more steps per interval, the same intervals and evaluations.
+    longer = dataclasses.replace(c, total_steps=20_000)
+    assert table.estimate(longer).run_s > est.run_s
+
+
+def test_other_horizons_lie_on_the_line_through_the_familys_probes():
+    table = CostTable([probe(ce(1), step_s=0.02, compile_s=20.0), probe(ce(5), step_s=0.06, compile_s=40.0),
+                       probe(Config("inverted_pendulum", budget="quick"), step_s=0.005)])
+    three = table.estimate(ce(3))
+    assert three.source == "fitted"
+    assert three.compile_s == pytest.approx(30.0)
+    sch = schedule(ce(3))
+    assert three.run_s == pytest.approx(2.0 + sch.num_intervals * (sch.steps_per_interval * 0.04 + 0.5))
+    assert table.estimate(ce(10)).compile_s == pytest.approx(65.0)  # extrapolated
+    # No probe of the family (Retrace), or one only (no line): no estimate.
+    assert table.estimate(Config("inverted_pendulum", expansion="retrace", horizon=3, budget="quick")) is None
+    assert CostTable([probe(ce(1), 0.02)]).estimate(ce(3)) is None
+    # Particles are a family of their own: their cost is not proportional to their number.
+    assert table.estimate(ce(3, particles=5)) is None
+
+
+def test_the_probe_set_estimates_every_config_of_the_quick_budget():
+    configs = costs.budget_configs("quick")
+    chosen = probe_set(configs)
+    assert len({kind(c) for c in chosen}) == len(chosen)  # one probe per kind
+    table = CostTable([probe(c, step_s=0.01 * (1 + c.horizon)) for c in chosen])
+    assert all(table.estimate(c) is not None for c in configs)
+    assert len(chosen) < len(configs)
+    fams = {family(c) for c in configs if c.horizon}
+    assert all(sum(family(p) == f and p.horizon > 0 for p in chosen) == 2 for f in fams
+               if len({c.horizon for c in configs if family(c) == f}) >= 2)
+
+
+def test_the_check_against_whole_runs_states_the_error():
+    c = ce(3)
+    table = CostTable([probe(c, step_s=0.04)])
+    est = table.estimate(c).total_s
+    (row,) = table.check([(c, 10.0, est - 10.0 + est)])  # the run took twice the estimate
+    assert row["error"] == pytest.approx(-0.5)
+    assert table.check([(ce(7, seeds=1), 1.0, 1.0)]) == []  # nothing to compare with
+
+
+def test_the_table_round_trips_through_its_file(tmp_path, monkeypatch):
+    table = CostTable([probe(ce(1), 0.02), probe(ce(5), 0.06)])
+    path = table.save(tmp_path / "costs.json")
+    again = CostTable.load(path)
+    assert again.estimate(ce(3)) == table.estimate(ce(3))
+    monkeypatch.setenv("DIMRETURN_COSTS", str(path))
+    monkeypatch.setattr(costs, "_DEFAULT", None)
+    assert estimate(ce(3)) == table.estimate(ce(3))
+    assert CostTable.load(tmp_path / "absent.json").probes == {}
+
+
+def test_plan_hours_schedules_the_longest_first_on_the_jobs():
+    table = CostTable([probe(ce(1), 0.02), probe(ce(5), 0.06)])
+    configs = [ce(1), ce(3), ce(5)]
+    totals = sorted((table.estimate(c).total_s for c in configs), reverse=True)
+    job_h, wall_h, unknown = costs.plan_hours(configs, table, 2)
+    assert job_h == pytest.approx(sum(totals) / 3600) and unknown == []
+    assert wall_h == pytest.approx(max(totals[0], totals[1] + totals[2]) / 3600)
+
+
+def test_measure_times_the_pieces_of_the_real_program():
+    """At smoke: the probe's timed segments are of the config's own schedule, cut to at most
+    SEGMENT_STEPS env steps, and its rate is what its segments and evaluation say."""
+    c = Config("inverted_pendulum", budget="smoke", seeds=1)
+    p = costs.measure(c, segments=2)
+    assert p.key == c.key and Config.from_dict(p.config) == c
+    assert p.segment_steps == min(schedule(c).steps_per_interval, costs.SEGMENT_STEPS["brax"])
+    assert len(p.segment_s) == 2 and p.compile_s > 0 and p.start_s > 0 and p.eval_s > 0
+    assert p.step_s == pytest.approx(max(p.segment_s[1] - p.eval_s, 0) / p.segment_steps)
+    assert CostTable([p]).estimate(c).source == "measured"
