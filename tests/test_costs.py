@@ -13,7 +13,9 @@ from dimreturn.train import schedule
 
 
 def probe(config: Config, step_s: float, compile_s: float = 30.0, start_s: float = 2.0, eval_s: float = 0.5) -> Probe:
-    return Probe(config.key, config.to_dict(), compile_s, start_s, 50, [9.9, 1.0, 1.0], eval_s, step_s)
+    """Made-up CPU seconds; the wall-clock ones twice as long (a shared machine): estimates use CPU seconds."""
+    return Probe(config.key, config.to_dict(), 50, 2 * compile_s, 2 * start_s, [20.0, 2.0, 2.0], 2 * eval_s,
+                 2 * step_s, compile_s, start_s, [9.9, 1.0, 1.0], eval_s, step_s)
 
 
 def ce(h: int, **kw) -> Config:
@@ -100,6 +102,8 @@ def test_measure_times_the_pieces_of_the_real_program():
     p = costs.measure(c, segments=2)
     assert p.key == c.key and Config.from_dict(p.config) == c
     assert p.segment_steps == min(schedule(c).steps_per_interval, costs.SEGMENT_STEPS["brax"])
-    assert len(p.segment_s) == 2 and p.compile_s > 0 and p.start_s > 0 and p.eval_s > 0
+    assert len(p.segment_s) == len(p.segment_cpu_s) == 2
+    assert min(p.compile_s, p.start_s, p.eval_s, p.compile_cpu_s, p.start_cpu_s, p.eval_cpu_s) > 0
     assert p.step_s == pytest.approx(max(p.segment_s[1] - p.eval_s, 0) / p.segment_steps)
+    assert p.step_cpu_s == pytest.approx(max(p.segment_cpu_s[1] - p.eval_cpu_s, 0) / p.segment_steps)
     assert CostTable([p]).estimate(c).source == "measured"

@@ -1,28 +1,31 @@
 """What a run costs on this machine: measured segments of the real program, and a fitted model.
 
-A run's wall time is its compile, its start (init, warm-up, a learned model's pre-training) and
+A run is its compile, its start (init, warm-up, a learned model's pre-training) and
 ``num_intervals`` log intervals, each ``steps_per_interval`` vectorised env steps with their
 updates followed by an evaluation. :func:`measure` times these pieces of a config's own compiled
 program: :meth:`Train.compile`, ``start``, and ``advance`` with its scan cut to at most
-:data:`SEGMENT_STEPS` env steps (the same step body; a whole interval of a long run would take
-minutes), plus the evaluation alone. The answer, a :class:`Probe`, gives the seconds of one
-vectorised env step with its updates (``step_s``), of one evaluation (``eval_s``) and of the
-start; :class:`CostTable` keeps the probes of a machine (committed as
-``book/measured/costs.json``) and estimates any config from them:
+:data:`SEGMENT_STEPS` env steps (the same step body; a whole interval of a long run takes
+minutes), plus the evaluation alone, each in wall-clock seconds and in CPU seconds of the process
+(all its threads). The answer, a :class:`Probe`, gives the seconds of one vectorised env step with
+its updates (``step``), of one evaluation (``eval``) and of the start. Estimates are in CPU
+seconds, i.e. job-seconds: what a run costs a job of a sweep, one process per core, whatever else
+shared the machine while it was probed.
 
-* a config whose kind (env, agent, method, horizon, particles, target analysis) was probed:
-  its own probe, scaled to its schedule (``start_s + num_intervals * (steps_per_interval *
-  step_s + eval_s)``) and linearly to its seed count;
-* another horizon or particle count of a probed family (env, agent, method, target analysis):
-  ``step_s`` and the compile on a line in the horizon through the family's probes with H > 0
-  (the target's cost grows with the model steps it takes); the start and the evaluation from
-  the family's nearest probe. Particles are part of the family: they are vmapped, so their
-  cost is not proportional to their number.
+:class:`CostTable` keeps the probes of a machine (committed as ``book/measured/costs.json``) and
+estimates any config from them:
 
-``python -m dimreturn.costs measure --budget quick`` probes what the table lacks (a family's
+* a config whose kind (env, agent, method, particles, target analysis, horizon) was probed: its
+  own probe, scaled to its schedule (``start + num_intervals * (steps_per_interval * step +
+  eval)``) and linearly to its seed count (the seeds are vmapped in one program);
+* another horizon of a probed family (the kind without the horizon): ``step`` and the compile on
+  a line in the horizon through the family's probes with H > 0 (a target's cost grows with the
+  model steps it takes), the start and the evaluation of the nearest probe. Particles are part
+  of the family: they are vmapped too, so their cost is not proportional to their number.
+
+``python -m dimreturn.costs measure --budget quick`` probes what the table lacks (each family's
 smallest and largest horizon, each env's plain agent); ``report`` writes ``costs.md``: the
-probes, the estimate of every config of the budget, and the estimates checked against whole
-runs in a results store (their recorded compile and run seconds), with the error.
+probes, the estimate of every config of the budget, and the estimates checked against the whole
+runs of a results store (their recorded compile and run seconds), with the error.
 """
 
 from __future__ import annotations
@@ -84,21 +87,42 @@ def kind(config: Config) -> tuple:
 
 @dataclass
 class Probe:
-    """The timed pieces of one config's program (all its seeds, this machine)."""
+    """The timed pieces of one config's program (all its seeds, this machine).
+
+    Each piece is timed twice: wall-clock seconds, and the CPU seconds of the process (all its
+    threads). Estimates use the CPU seconds: on a machine shared with other work they are what the
+    piece costs with a core to itself, which is what a job of a sweep gets (one process per core).
+    """
 
     key: str
     config: dict  # Config.to_dict()
+    segment_steps: int  # vectorised env steps of a timed segment
     compile_s: float  # Train.compile: start and advance
     start_s: float  # init + warm-up (+ pre-training)
-    segment_steps: int  # vectorised env steps of a timed segment
     segment_s: list[float]  # each timed segment of advance, evaluation included
     eval_s: float  # one evaluation alone (median)
     step_s: float  # one vectorised env step with its updates: median segment less eval, per step
+    compile_cpu_s: float
+    start_cpu_s: float
+    segment_cpu_s: list[float]
+    eval_cpu_s: float
+    step_cpu_s: float
     machine: dict = field(default_factory=dict)  # cpu, cores, load before, code, date
 
     @property
     def cfg(self) -> Config:
         return Config.from_dict(self.config)
+
+
+class _Clock:
+    """Wall and process CPU seconds of a block: ``with clock: ...`` then ``clock.wall, clock.cpu``."""
+
+    def __enter__(self):
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall, self.cpu = time.perf_counter() - self._wall, time.process_time() - self._cpu
 
 
 def _machine() -> dict:
@@ -124,28 +148,32 @@ def measure(config: Config, segments: int = SEGMENTS) -> Probe:
     steps = min(real.steps_per_interval, SEGMENT_STEPS[config.preset.family])
     train.schedule = dataclasses.replace(real, steps_per_interval=steps)
     keys = train.keys()
-    t0 = time.perf_counter()
-    start, advance = train.compile(keys)
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rs = jax.block_until_ready(start(keys))
-    start_s = time.perf_counter() - t0
+    with _Clock() as compiled:
+        start, advance = train.compile(keys)
+    with _Clock() as started:
+        rs = jax.block_until_ready(start(keys))
     evaluate = jax.jit(train._over_seeds(lambda pair: train.evaluate(*pair)))
     eval_keys = jax.random.split(jax.random.PRNGKey(1), config.seeds)
     jax.block_until_ready(evaluate((rs, eval_keys)))  # compile (not counted: the run's compile has it)
-    segment_s, eval_times = [], []
+    segments_, evals = [], []
     for _ in range(segments):
-        t0 = time.perf_counter()
-        rs, metrics = advance(rs)
-        jax.block_until_ready(metrics)
-        segment_s.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        jax.block_until_ready(evaluate((rs, eval_keys)))
-        eval_times.append(time.perf_counter() - t0)
-    eval_s = statistics.median(eval_times)
-    counted = segment_s[1:] or segment_s
-    step_s = max(statistics.median(counted) - eval_s, 0.0) / steps
-    return Probe(config.key, config.to_dict(), compile_s, start_s, steps, segment_s, eval_s, step_s, machine)
+        with _Clock() as segment:
+            rs, metrics = advance(rs)
+            jax.block_until_ready(metrics)
+        with _Clock() as evaluated:
+            jax.block_until_ready(evaluate((rs, eval_keys)))
+        segments_.append(segment)
+        evals.append(evaluated)
+
+    def per_step(of: str) -> tuple[list[float], float, float]:
+        times = [getattr(c, of) for c in segments_]
+        eval_ = statistics.median(getattr(c, of) for c in evals)
+        counted = times[1:] or times
+        return times, eval_, max(statistics.median(counted) - eval_, 0.0) / steps
+
+    wall, cpu = per_step("wall"), per_step("cpu")
+    return Probe(config.key, config.to_dict(), steps, compiled.wall, started.wall, *wall,
+                 compiled.cpu, started.cpu, *cpu, machine)
 
 
 # ----- the table -----------------------------------------------------------------------------------
@@ -179,24 +207,19 @@ class CostTable:
         return {kind(p.cfg): p for p in self.probes.values()}
 
     def estimate(self, config: Config) -> Estimate | None:
-        """``config``'s compile and run seconds on the table's machine, or None (no probe of its family)."""
+        """``config``'s compile and run job-seconds on the table's machine, or None (no probe of its
+        family, or one probe only and another horizon)."""
         exact = self._by_kind().get(kind(config))
         if exact is not None:
-            return Estimate(exact.compile_s, _run_s(config, exact, exact.step_s), "measured")
+            return Estimate(exact.compile_cpu_s, _run_s(config, exact, exact.step_cpu_s), "measured")
         fam = [p for p in self.probes.values() if family(p.cfg) == family(config)]
-        if not fam:
-            return None
-        x = config.horizon * config.particles
-        nearest = min(fam, key=lambda p: abs(p.cfg.horizon * p.cfg.particles - x))
         expanded = [p for p in fam if p.cfg.horizon > 0]
-        step_s = _line([(p.cfg.horizon * p.cfg.particles, p.step_s / _seed_scale(p.cfg, nearest.cfg))
-                        for p in expanded], x) if len(expanded) >= 2 and x > 0 else None
-        compile_s = _line([(p.cfg.horizon * p.cfg.particles, p.compile_s) for p in expanded], x) \
-            if len(expanded) >= 2 and x > 0 else nearest.compile_s
-        if step_s is None:
-            return None  # one probe gives no line
-        step_s = _line([(p.cfg.horizon, p.step_s / _seed_scale(p.cfg, nearest.cfg)) for p in expanded], x)
-        compile_s = _line([(p.cfg.horizon, p.compile_s) for p in expanded], x)
+        if len(expanded) < 2 or config.horizon == 0:
+            return None
+        nearest = min(expanded, key=lambda p: abs(p.cfg.horizon - config.horizon))
+        step_s = _line([(p.cfg.horizon, p.step_cpu_s / _seed_scale(p.cfg, nearest.cfg)) for p in expanded],
+                       config.horizon)
+        compile_s = _line([(p.cfg.horizon, p.compile_cpu_s) for p in expanded], config.horizon)
         return Estimate(compile_s, _run_s(config, nearest, step_s), "fitted")
 
     def check(self, runs: Sequence[tuple[Config, float, float]]) -> list[dict]:
@@ -222,8 +245,8 @@ def _run_s(config: Config, probe: Probe, step_s_at_probe_seeds: float) -> float:
 
     sch = schedule(config)
     scale = _seed_scale(config, probe.cfg)
-    start = probe.start_s * scale * (sch.warmup_steps / max(schedule(probe.cfg).warmup_steps, 1))
-    return start + sch.num_intervals * scale * (sch.steps_per_interval * step_s_at_probe_seeds + probe.eval_s)
+    start = probe.start_cpu_s * scale * (sch.warmup_steps / max(schedule(probe.cfg).warmup_steps, 1))
+    return start + sch.num_intervals * scale * (sch.steps_per_interval * step_s_at_probe_seeds + probe.eval_cpu_s)
 
 
 def _line(points: Sequence[tuple[float, float]], x: float) -> float:
@@ -319,8 +342,9 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
                         table = CostTable.load(table_path)  # another measure may have written meanwhile
                         table.add(Probe(**answer[1]))
                         table.save(table_path)
-                        bar.write(f"probed {_name(c)}: compile {answer[1]['compile_s']:.0f} s, "
-                                  f"step {answer[1]['step_s'] * 1e3:.1f} ms, eval {answer[1]['eval_s']:.2f} s")
+                        bar.write(f"probed {_name(c)}: compile {answer[1]['compile_cpu_s']:.0f} s, "
+                                  f"step {answer[1]['step_cpu_s'] * 1e3:.1f} ms, eval {answer[1]['eval_cpu_s']:.2f} s "
+                                  f"(CPU; wall {answer[1]['compile_s']:.0f} s, {answer[1]['step_s'] * 1e3:.1f} ms)")
                     else:
                         bar.write(f"FAILED {_name(c)}: {answer[1]}")
                     bar.update()
@@ -363,12 +387,16 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
     lines = [f"Probes timed on {', '.join(machines)}; code {', '.join(codes)}; "
              f"`python -m dimreturn.costs measure --budget {budget}` adds what is missing, "
              f"`python -m dimreturn.costs report --budget {budget} --results results` writes this page.", "",
+             "CPU seconds of the probe's process (all its threads): what each piece costs a job with a core "
+             "to itself; in brackets the wall-clock seconds, longer where the machine was shared (the load "
+             "average before each probe is in costs.json).", "",
              "| run | seeds | compile s | start s | ms per env step (all seeds) | ms per seed-transition | eval s |",
              "|---|---|---|---|---|---|---|"]
     for p in probes:
         c = p.cfg
-        lines.append(f"| {_name(c)} | {c.seeds} | {p.compile_s:.0f} | {p.start_s:.1f} | {p.step_s * 1e3:.1f} "
-                     f"| {p.step_s * 1e3 / (c.seeds * c.num_envs):.2f} | {p.eval_s:.2f} |")
+        lines.append(f"| {_name(c)} | {c.seeds} | {p.compile_cpu_s:.0f} ({p.compile_s:.0f}) "
+                     f"| {p.start_cpu_s:.1f} ({p.start_s:.1f}) | {p.step_cpu_s * 1e3:.1f} ({p.step_s * 1e3:.1f}) "
+                     f"| {p.step_cpu_s * 1e3 / (c.seeds * c.num_envs):.2f} | {p.eval_cpu_s:.2f} ({p.eval_s:.2f}) |")
     configs = budget_configs(budget)
     job_h, wall1, unknown = plan_hours(configs, table, 1)
     _, wall2, _ = plan_hours(configs, table, 2)

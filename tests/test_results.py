@@ -1,0 +1,32 @@
+"""Every record committed in ``results/`` is valid for the current code: complete, its key the hash
+of its config, and its config one that the current grids resolve at its budget (so a change of a
+budget or a default that would orphan committed records fails here, not silently in the book)."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from dimreturn.config import Config
+from dimreturn.costs import budget_configs
+from dimreturn.store import Store
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+KEYS = Store(RESULTS).keys()
+
+
+@pytest.mark.parametrize("key", KEYS)
+def test_a_committed_record_is_valid_and_current(key):
+    problems = Store(RESULTS).problems(key)
+    assert problems == [], f"record {key}: {'; '.join(problems)}"
+    config = Config.from_dict(json.loads((RESULTS / key / "config.json").read_text()))
+    assert config.key == key
+    current = {c.key for c in budget_configs(config.budget)}
+    assert key in current, (f"record {key} ({config.method} {config.env} H={config.horizon} at {config.budget}) "
+                            f"is no config of the current grids at its budget")
+    prov = json.loads((RESULTS / key / "provenance.json").read_text())
+    commit = prov["git"]["commit"]
+    assert commit and not prov["git"]["dirty"], f"record {key} was not made by committed code"
+    ancestor = subprocess.run(["git", "-C", str(RESULTS.parent), "merge-base", "--is-ancestor", commit, "HEAD"])
+    assert ancestor.returncode == 0, f"record {key} was made by commit {commit}, which is not in this history"
