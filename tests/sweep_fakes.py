@@ -1,8 +1,9 @@
-"""Stand-ins for ``dimreturn.train.run`` in the store and sweep tests: no JAX, fast, picklable.
+"""Stand-ins for ``dimreturn.train.run`` and the cost table in the store, sweep and plan tests:
+no JAX, fast, picklable.
 
 :class:`FakeRun` returns a well-formed :class:`RunResult` and leaves marker files
 (``<key>.<pid>.<n>.start`` / ``.end``) so a test counts how often each config really ran, even
-across processes that were killed.
+across processes that were killed. :func:`hours_estimate` is a fake cost table.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from dimreturn.config import Config
+from dimreturn.costs import Estimate
 from dimreturn.records import RunResult, SeedFate
 
 
@@ -38,6 +40,25 @@ def fake_result(config: Config, diverge_seed: int | None = None) -> RunResult:
 
 def quick_run(config: Config, progress: bool = True) -> RunResult:
     return fake_result(config)
+
+
+def slow_run(config: Config, progress: bool = True) -> RunResult:
+    """A run of ten minutes that leaves its markers in ``$SWEEP_FAKES_MARKERS`` (for the CLI)."""
+    return FakeRun(os.environ["SWEEP_FAKES_MARKERS"], seconds=600)(config, progress)
+
+
+def hours_estimate(config: Config) -> Estimate | None:
+    """A fake cost table: horizon + 1 hours per run, a tenth of it compiling; actor expansion
+    has no estimate."""
+    if config.expansion == "actor":
+        return None
+    total = (config.horizon + 1) * 3600.0
+    return Estimate(compile_s=total / 10, run_s=total * 9 / 10, source="measured")
+
+
+def no_estimate(config: Config) -> Estimate | None:
+    """A cost table that covers nothing."""
+    return None
 
 
 def markers(folder: Path, key: str, phase: str) -> list[Path]:

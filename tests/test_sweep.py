@@ -5,6 +5,7 @@ end, so each test counts how often every config really ran.
 """
 
 import argparse
+import contextlib
 import functools
 import json
 import os
@@ -158,8 +159,8 @@ def test_resume_after_sigkill_runs_every_config_exactly_once(tmp_path):
     sweeper.wait()
     results = tmp_path / "results"
     before = record_files(results)
-    assert set(before) == {c.key for c in SMOKE[:4]}  # the four finished runs, complete
-    killed = SMOKE[4].key
+    assert len(before) == 4 and set(before) < {c.key for c in SMOKE}  # the four finished runs, complete
+    (killed,) = set(counts(tmp_path / "markers", "start")) - set(before)  # runs start longest estimate first
     assert counts(tmp_path / "markers", "start")[killed] == 1 and not (results / killed).exists()
 
     (tmp_path / "markers" / "blocked").unlink()
@@ -193,6 +194,85 @@ def test_resume_after_sigkill_with_two_worker_processes(tmp_path):
     starts = counts(tmp_path / "markers", "start")
     assert all(starts[k] == started_before[k] for k in before)  # stored runs were not rerun
     assert all(starts[c.key] >= 1 for c in SMOKE_TWO)
+
+
+def session_processes(sid: int) -> list[int]:
+    """Pids of the live processes of session ``sid`` (zombies aside), read from /proc."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, _ppid, _pgrp, session = stat.read_text().rsplit(")", 1)[1].split()[:4]
+        except (OSError, ValueError):
+            continue  # gone meanwhile
+        if int(session) == sid and state != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_an_interrupted_sweep_leaves_no_worker_running(tmp_path, signum):
+    if signal.getsignal(signum) is signal.SIG_IGN:
+        pytest.skip(f"{signum.name} is ignored here, so in the sweep too")
+    env = {**os.environ, "SWEEP_FAKES_MARKERS": str(tmp_path / "m"),
+           "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-m", "dimreturn.sweep", "sac_main", "--budget", "smoke", "--horizons", "0", "1", "3",
+           "--methods", *TWO_METHODS, "--jobs", "2", "--results", str(tmp_path / "r"), "--no-jax-cache",
+           "--run-fn", "sweep_fakes:slow_run", "--estimate-fn", "sweep_fakes:hours_estimate"]
+    sweeper = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: len(list((tmp_path / "m").glob("*.start"))) == 2, sweeper)  # both workers in a run
+        workers = {int(p.name.split(".")[1]) for p in (tmp_path / "m").glob("*.start")}
+        assert set(session_processes(sweeper.pid)) >= workers | {sweeper.pid}
+        os.kill(sweeper.pid, signum)  # the sweep only, not its process group
+        output, _ = sweeper.communicate(timeout=60)
+        assert sweeper.returncode == 128 + signum, output
+        deadline = time.monotonic() + 15  # what the sweep stopped may take a moment to exit
+        while session_processes(sweeper.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert session_processes(sweeper.pid) == []
+    finally:  # a failing test must not leave its processes running
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(sweeper.pid, signal.SIGKILL)
+        sweeper.wait()
+
+
+INTERRUPTED_SCRIPT = """
+import os, signal, sys, threading, time
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+from sweep_fakes import FakeRun, hours_estimate
+from dimreturn.sweep import sweep
+markers = Path({markers!r})
+
+def interrupt():  # Ctrl-C once both workers are in a run
+    while len(list(markers.glob("*.start"))) < 2:
+        time.sleep(0.05)
+    os.kill(os.getpid(), signal.SIGINT)
+
+threading.Thread(target=interrupt, daemon=True).start()
+try:
+    sweep("sac_main", "smoke", results={results!r}, jobs=2, compilation_cache=False, progress=False,
+          horizons=[0, 1, 3], methods=["ce-oracle", "retrace"], run_fn=FakeRun(str(markers), seconds=600),
+          estimate=hours_estimate)
+except KeyboardInterrupt:
+    workers = [int(p.name.split(".")[1]) for p in markers.glob("*.start")]
+    print("workers", len(workers), "running", len([w for w in workers if Path(f"/proc/{{w}}").exists()]))
+"""
+
+
+def test_an_interrupted_sweep_call_stops_its_workers_before_it_raises(tmp_path):
+    # The caller lives on (a notebook's kernel): its exit does not stop the workers for it.
+    script = INTERRUPTED_SCRIPT.format(tests=str(TESTS), markers=str(tmp_path / "m"), results=str(tmp_path / "r"))
+    sweeper = subprocess.Popen([sys.executable, "-c", script], start_new_session=True, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    try:
+        output, _ = sweeper.communicate(timeout=120)
+        assert "workers 2 running 0" in output, output
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(sweeper.pid, signal.SIGKILL)
+        sweeper.wait()
 
 
 def test_two_local_worker_processes(tmp_path):
@@ -374,5 +454,6 @@ def test_cli_exit_code_1_when_a_run_failed(tmp_path, monkeypatch):
 def test_python_dash_m_entry_point(tmp_path):
     out = subprocess.run([sys.executable, "-m", "dimreturn.sweep", "discount", "--budget", "smoke", "--dry-run",
                           "--results", str(tmp_path)], capture_output=True, text=True, check=True)
-    assert out.stdout.count("missing") == len(GRIDS["discount"].configs("smoke"))
+    listed = out.stdout.splitlines()
+    assert sum(line.startswith("missing  ") for line in listed) == len(GRIDS["discount"].configs("smoke"))
     assert "gamma=0.9" in out.stdout and "gammas 0.99 left out" in out.stdout

@@ -2,6 +2,10 @@
 
 ``make book BUDGET=quick`` runs ``python -m dimreturn.book --budget quick --results results``:
 
+0. it prints, per grid, the runs stored and missing and the estimated hours of the missing ones
+   at ``--jobs`` (:func:`outlook`; ``--dry-run`` prints only that). ``--train-only`` then trains
+   every missing run of the book in one pool, longest first, within ``--hours`` if given, and
+   executes no notebook (:func:`train_only`); the notebooks themselves train without a deadline.
 1. each notebook of :data:`CHAPTERS` (``notebooks/<name>.ipynb``, in the order of ``_toc.yml``)
    is executed by papermill with the parameters ``budget``, ``results``, ``executor``, ``jobs``
    and ``figures`` into an executed copy; the source notebooks are never written. A notebook
@@ -544,20 +548,65 @@ def setup() -> None:
 # ----- the driver ------------------------------------------------------------------------------
 
 
-def missing_runs(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS) -> dict[str, tuple[int, int]]:
-    """Per grid the chapters use, and ``"all"`` (grids share runs): (configs at the budget,
-    configs not stored in ``results``)."""
+def grid_configs(budget: str, chapters: Iterable[Chapter] = CHAPTERS) -> dict[str, list[Config]]:
+    """The configs of each grid ``chapters`` use at ``budget``, grids in the order pages first run them."""
     from dimreturn.grids import get_grid
-    from dimreturn.store import Store
 
-    store, out, every = Store(results), {}, {}
-    for name in dict.fromkeys(g for c in chapters for g in c.grids):
-        configs = get_grid(name).configs(budget)
-        stored = {c.key: store.has(c) for c in configs}
-        every.update(stored)
-        out[name] = (len(configs), sum(not v for v in stored.values()))
-    out["all"] = (len(every), sum(not v for v in every.values()))
-    return out
+    return {name: get_grid(name).configs(budget) for name in dict.fromkeys(g for c in chapters for g in c.grids)}
+
+
+def outlook(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, *, jobs: int = 2,
+            deadline: float | None = None, estimate=None, now: float | None = None) -> str:
+    """What the book's grids need, printed before anything trains (all that ``--dry-run`` prints).
+
+    Per grid of ``chapters``: its runs, how many are stored, what the missing ones take at
+    ``jobs`` (:meth:`dimreturn.plan.Plan.summary`). Then the book's distinct runs (grids share
+    records: each is counted once), planned in one pool as ``--train-only`` runs them -- with
+    ``deadline`` (a ``time.time()``), what fits it -- and, without one, what the notebooks take
+    training grid by grid, each run by the first page that needs it. The runs without an
+    estimate and those left out for the deadline are named. ``estimate``: the cost table
+    (default :func:`dimreturn.costs.estimate`)."""
+    from dimreturn.plan import default_estimate, hours, plan_deadline
+    from dimreturn.store import Store
+    from dimreturn.sweep import describe
+
+    store, estimate = Store(results), estimate or default_estimate
+    now = time.time() if now is None else now
+    stored: dict[str, bool] = {}
+    distinct: dict[str, Config] = {}
+    lines, page_by_page = [], 0.0
+    for name, configs in grid_configs(budget, chapters).items():
+        for c in configs:
+            if c.key not in stored:  # each record checked once
+                stored[c.key] = store.has(c)
+        missing = [c for c in configs if not stored[c.key]]
+        plan = plan_deadline(missing, estimate, jobs, now=now)
+        lines.append(f"  {name}: {plan.summary(len(configs), len(configs) - len(missing))}")
+        page_by_page += plan_deadline([c for c in missing if c.key not in distinct], estimate, jobs, now=now).wall_s
+        distinct.update((c.key, c) for c in configs)
+    missing = [c for c in distinct.values() if not stored[c.key]]
+    pool = plan_deadline(missing, estimate, jobs, deadline, now)
+    lines.append(f"  all grids in one pool (--train-only), each run counted once: "
+                 f"{pool.summary(len(distinct), len(distinct) - len(missing))}")
+    if deadline is None and pool.started:
+        lines.append(f"    the notebooks, training grid by grid: {hours(page_by_page)} at --jobs {jobs}")
+    unknown = "no estimate" if deadline is None else "no estimate, not started under the deadline"
+    lines += [f"    {unknown}: {describe(c)}" for c in pool.unknown]
+    lines += [f"    left out for the deadline: {describe(c)} (estimated {hours(pool.seconds[c.key])})"
+              for c in pool.left_out]
+    return "\n".join(lines)
+
+
+def train_only(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, **options):
+    """Train every run the ``chapters`` lack in one pool (``--train-only``): with ``jobs=2`` both
+    slots stay busy across grids, where the notebooks sweep grid by grid. ``options``: those of
+    :func:`dimreturn.sweep.run_configs` (``deadline``, ``jobs``, ``executor``, ``estimate``,
+    ``run_fn``, which runs under the book's per-key locks). Prints and returns the summary."""
+    from dimreturn.sweep import run_configs
+
+    configs = {c.key: c for configs in grid_configs(budget, chapters).values() for c in configs}
+    options["run_fn"] = LockedRun(results, options.get("run_fn"))
+    return run_configs("book", budget, list(configs.values()), results=results, **options)
 
 
 def execute(chapter: Chapter, budget: str, results: Path, output: Path, *, executor: str = "local", jobs: int = 1,
@@ -719,27 +768,49 @@ def build(source: Path, *, quiet: bool = True) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from dimreturn.sweep import add_plan_options, plan_arguments
+
     parser = argparse.ArgumentParser(prog="python -m dimreturn.book", description=__doc__.splitlines()[0])
     parser.add_argument("--budget", choices=BUDGET_NAMES, default="quick", help="default: quick")
     parser.add_argument("--results", default="results", help="results store (default: results)")
     parser.add_argument("--executor", choices=("local", "submitit-local", "slurm"), default="local")
-    parser.add_argument("--jobs", type=int, default=2,
-                        help="runs at a time for missing records, each in its own process (default 2: "
-                             "stepping a simulator uses about one core)")
+    add_plan_options(parser, 2, "runs at a time for missing records, each in its own process (default 2: "
+                                "stepping a simulator uses about one core)")
+    parser.add_argument("--train-only", action="store_true",
+                        help="train every missing run of the book (of --only's notebooks) in one pool of --jobs "
+                             "slots, longest first, and stop: no notebook is executed")
     parser.add_argument("--only", nargs="+", metavar="NOTEBOOK", choices=[c.name for c in CHAPTERS],
                         help="execute only these notebooks (the others must have executed copies already)")
     parser.add_argument("--no-build", action="store_true", help="execute the notebooks, do not render")
     parser.add_argument("--log-output", action="store_true", help="stream the notebooks' outputs here")
     args = parser.parse_args(argv)
+    if args.hours is not None and not (args.train_only or args.dry_run):
+        parser.error("argument --hours: allowed only with --train-only or --dry-run (the notebooks train "
+                     "without a deadline)")
+    if args.run_fn and not args.train_only:
+        parser.error("argument --run-fn: allowed only with --train-only (the notebooks train with dimreturn.train.run)")
+    now = time.time()
+    try:
+        planning = plan_arguments(args, now)
+    except ValueError as error:
+        parser.error(str(error))
 
     budget, results = args.budget, resolve(args.results)
     source = stage_dir(budget)
     executed = source / "notebooks"
     todo = [c for c in CHAPTERS if not args.only or c.name in args.only]
     print(f"dimreturn book at budget '{budget}' ({budget_summary(budget)}); results store {results}", flush=True)
-    for grid, (n, missing) in missing_runs(budget, results, todo).items():
-        name = "distinct runs of these grids" if grid == "all" else grid
-        print(f"  {name}: {n} runs, {n - missing} stored, {missing} to run", flush=True)
+    print(outlook(budget, results, todo, jobs=args.jobs, deadline=planning["deadline"],
+                  estimate=planning["estimate"], now=now), flush=True)
+    if args.dry_run:
+        return 0
+    if args.train_only:
+        try:
+            summary = train_only(budget, results, todo, executor=args.executor, jobs=args.jobs, **planning)
+        except KeyboardInterrupt:
+            print("interrupted; what finished is stored, the same command resumes", file=sys.stderr)
+            return 130
+        return 0 if summary.ok else 1
     started = time.time()
     for i, chapter in enumerate(todo, 1):
         t0 = time.time()

@@ -20,18 +20,28 @@ Every executor runs :func:`run_and_store` per config: a failing run is caught, i
 written to the store's ``failures/``, and the others go on. Records are written atomically,
 so a killed sweep resumes where it stopped when started again. JAX's persistent compilation
 cache is on by default (:mod:`dimreturn.compile_cache`).
+
+Runs start longest estimate first (:mod:`dimreturn.plan`, estimates from :mod:`dimreturn.costs`),
+and a ``deadline`` starts only runs expected to end by it: the ``local`` executor picks the
+next run at the real clock whenever a slot frees; ``submitit-local`` and ``slurm`` select the
+runs up front from the simulated schedule (for SLURM with ``array_parallelism`` tasks at a time
+from now: queue waits are not modelled). The progress bar counts estimated seconds, so its
+ETA means something. SIGINT or SIGTERM stops the worker processes before the sweep exits.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import importlib
 import multiprocessing
 import multiprocessing.connection
 import re
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +53,7 @@ from dimreturn import provenance
 from dimreturn.compile_cache import enable_compilation_cache
 from dimreturn.config import BUDGET_NAMES, Config
 from dimreturn.grids import GRIDS, Grid, get_grid
+from dimreturn.plan import Estimator, Plan, Queue, default_estimate, hours, parse_hours, parse_jobs, plan_deadline
 from dimreturn.records import RunResult
 from dimreturn.store import Quarantined, Store
 
@@ -131,38 +142,72 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
 Task = Callable[..., Outcome]  # task(config, progress=bool): run_and_store with the sweep's settings
 
 
-def _in_process(todo: Sequence[Config], task: Task, progress: bool) -> Iterator[Outcome]:
-    for config in todo:
+def _in_process(queue: Queue, task: Task, progress: bool, clock: Callable[[], float]) -> Iterator[Outcome]:
+    while (config := queue.take(clock())) is not None:
         yield task(config, progress=progress)  # the run's own progress bar, under the sweep's
 
 
 def _child(task: Task, config: Config, send) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the sweep decides
     send.send(task(config, progress=False))
     send.close()
 
 
-def _in_subprocesses(todo: Sequence[Config], task: Task, jobs: int, store: Store) -> Iterator[Outcome]:
+def _in_subprocesses(queue: Queue, task: Task, jobs: int, store: Store,
+                     clock: Callable[[], float]) -> Iterator[Outcome]:
     """``jobs`` spawned processes at a time, a fresh one per run (JAX state never leaks between
-    runs); a process that dies without an answer (killed, out of memory) fails only its run."""
+    runs); a process that dies without an answer (killed, out of memory) fails only its run.
+    A free slot takes the queue's next run at the real clock. Closed early (an interrupt, an
+    error), the generator terminates the processes still running: none outlives the sweep."""
     context = multiprocessing.get_context("spawn")  # fork and JAX's threads do not mix
-    pending, running = list(todo), {}
-    while pending or running:
-        while pending and len(running) < jobs:
-            config = pending.pop(0)
-            receive, send = context.Pipe(duplex=False)
-            process = context.Process(target=_child, args=(task, config, send), daemon=True)
-            process.start()
-            send.close()
-            running[process.sentinel] = (process, receive, config)
-        for sentinel in multiprocessing.connection.wait(list(running)):
-            process, receive, config = running.pop(sentinel)
-            try:
-                outcome = receive.recv() if receive.poll() else None
-            except EOFError:
-                outcome = None
-            process.join()
+    running = {}
+    try:
+        while True:
+            while len(running) < jobs and (config := queue.take(clock())) is not None:
+                receive, send = context.Pipe(duplex=False)
+                process = context.Process(target=_child, args=(task, config, send), daemon=True)
+                process.start()
+                send.close()
+                running[process.sentinel] = (process, receive, config)
+            if not running:
+                return
+            for sentinel in multiprocessing.connection.wait(list(running)):
+                process, receive, config = running.pop(sentinel)
+                try:
+                    outcome = receive.recv() if receive.poll() else None
+                except EOFError:
+                    outcome = None
+                process.join()
+                receive.close()
+                yield outcome or _failed(store, config, f"worker process died with exit code {process.exitcode}")
+    finally:
+        for process, _, _ in running.values():
+            process.terminate()
+        for process, receive, _ in running.values():
+            process.join(10)
+            if process.is_alive():
+                process.kill()
+                process.join()
             receive.close()
-            yield outcome or _failed(store, config, f"worker process died with exit code {process.exitcode}")
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """Within: SIGTERM raises ``SystemExit(143)`` as Ctrl-C raises KeyboardInterrupt, so that the
+    executors clean up (by default SIGTERM ends the sweep at once and its worker processes run
+    on, adopted by init). Python handles signals in the main thread only; elsewhere a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 class ClusterTask:
@@ -231,6 +276,8 @@ def _on_submitit(todo: Sequence[Config], task: Task, cluster: str, options: Clus
                  jobs: int, store: Store, wait: bool) -> Iterator[Outcome]:
     """SLURM: one job array, throttled by the scheduler. Local: ``jobs`` submitit processes at a
     time (its local executor would start every job at once)."""
+    if not todo:
+        return
     import submitit
 
     executor = submitit.AutoExecutor(folder=store.root / ".submitit" / "%j", cluster=cluster)
@@ -295,6 +342,8 @@ class Summary:
     quarantined: list[Quarantined]
     dropped: list[str]
     wall_s: float = 0.0
+    #: not started for the deadline: (config, estimated seconds; None: no estimate)
+    left_out: list[tuple[Config, float | None]] = field(default_factory=list)
 
     def _with(self, status: str) -> list[Outcome]:
         return [o for o in self.outcomes if o.status == status]
@@ -318,6 +367,7 @@ class Summary:
 
     @property
     def ok(self) -> bool:
+        """No run failed (runs left out for the deadline are not failures)."""
         return not self.failed
 
     def __str__(self) -> str:
@@ -326,6 +376,8 @@ class Summary:
                 f"{len(self.done)} done, {skipped} already stored, {len(self.failed)} failed")
         if self.submitted:
             head += f", {len(self.submitted)} submitted (sweep again to collect them)"
+        if self.left_out:
+            head += f", {len(self.left_out)} left out for the deadline"
         lines = [head + f"; {self.wall_s:.0f} s"]
         lines += [f"  dropped at this budget: {line}" for line in self.dropped]
         for q in self.quarantined:
@@ -335,89 +387,202 @@ class Summary:
             lines.append(f"  diverged: {name} seed {fate['seed']}{at} ({fate.get('reason') or 'unknown'})")
         for o in self.failed:
             lines.append(f"  FAILED: {o.name}: {o.error} (traceback: {o.log})")
+        for config, seconds in self.left_out:
+            why = "no estimate: not started under a deadline" if seconds is None else \
+                f"estimated {hours(seconds)}, does not fit"
+            lines.append(f"  left out for the deadline: {describe(config)} ({why})")
         return "\n".join(lines)
 
 
-def sweep(grid: str | Grid, budget: str = "quick", *, executor: str = "local", results: str | Path = "results",
-          jobs: int = 1, envs: Iterable[str] | None = None, horizons: Iterable[int] | None = None,
-          methods: Iterable[str] | None = None, gammas: Iterable[float] | None = None, seeds: int | None = None,
-          run_fn: RunFn | None = None, compilation_cache: str | Path | None | bool = None,
-          cluster: ClusterOptions | None = None, wait: bool = True, progress: bool = True,
-          verbose: bool = True) -> Summary:
-    """Run every config of ``grid`` at ``budget`` that ``results`` does not hold yet.
+class _Progress:
+    """The sweep's one progress bar, over the runs it starts. It counts estimated seconds when
+    every such run has an estimate -- tqdm's rate is then estimated seconds per second, and its
+    ETA a real one -- else runs. Its postfix: runs done of the runs to start, and failures. A run
+    the real clock fits in beyond the plan (one before it ended early) adds to the total."""
+
+    FORMAT = "{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}{postfix}]"
+
+    def __init__(self, plan: Plan, queue: Queue | None, desc: str, disable: bool):
+        self.plan, self.queue = plan, queue
+        self.in_seconds = bool(plan.order) and all(plan.seconds[c.key] is not None for c in plan.order)
+        self.keys = {c.key for c in plan.order}  # the runs to start, so far
+        self.done = self.failed = 0
+        self.bar = tqdm(total=self._total(), desc=desc, bar_format=self.FORMAT, disable=disable, position=0)
+        self._postfix()
+
+    def _weight(self, key: str) -> float:
+        return (self.plan.seconds.get(key) or 0.0) if self.in_seconds else 1
+
+    def _total(self) -> float:
+        return sum(self._weight(k) for k in self.keys)
+
+    def _postfix(self) -> None:
+        self.bar.set_postfix_str(f"{self.done}/{len(self.keys)} runs, {self.failed} failed", refresh=False)
+
+    def advance(self, outcome: Outcome) -> None:
+        if self.queue is not None:
+            self.keys |= {c.key for c in self.queue.started}
+        self.bar.total = self._total()
+        self.done += 1
+        self.failed += outcome.status == "failed"
+        self._postfix()
+        self.bar.update(self._weight(outcome.key))
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def sweep(grid: str | Grid, budget: str = "quick", *, envs: Iterable[str] | None = None,
+          horizons: Iterable[int] | None = None, methods: Iterable[str] | None = None,
+          gammas: Iterable[float] | None = None, seeds: int | None = None, **options) -> Summary:
+    """Run every config of ``grid`` at ``budget`` that the results store does not hold yet.
 
     Overrides (``envs``, ``horizons``, ``methods``, ``gammas``, ``seeds``) are validated
-    against the grid before anything runs. ``jobs``: runs at a time for ``local`` (more than
-    one: each in a subprocess) and ``submitit-local``; SLURM throttles by
-    ``cluster.array_parallelism``. ``run_fn`` replaces :func:`dimreturn.train.run` (it must
-    be picklable for the subprocess and cluster executors). ``compilation_cache``: a
-    directory, None for :func:`~dimreturn.compile_cache.default_cache_dir`, False for none.
-    ``wait=False`` returns once a SLURM array is submitted. Prints and returns the
+    against the grid before anything runs; ``options`` are those of :func:`run_configs`.
+    Prints and returns the :class:`Summary`.
+    """
+    grid = get_grid(grid)
+    plan = grid.resolve(budget, envs=envs, horizons=horizons, methods=methods, gammas=gammas, seeds=seeds)
+    return run_configs(grid.name, budget, plan.configs, dropped=plan.dropped, **options)
+
+
+def run_configs(name: str, budget: str, configs: Sequence[Config], *, dropped: Sequence[str] = (),
+                executor: str = "local", results: str | Path = "results", jobs: int = 1,
+                run_fn: RunFn | None = None, compilation_cache: str | Path | None | bool = None,
+                cluster: ClusterOptions | None = None, wait: bool = True, progress: bool = True,
+                verbose: bool = True, deadline: float | None = None, estimate: Estimator | None = None,
+                clock: Callable[[], float] = time.time) -> Summary:
+    """Run the ``configs`` that ``results`` lacks (a grid's, or the book's in one pool), longest
+    estimate first; ``name`` labels the summary and the progress bar.
+
+    ``jobs``: runs at a time for ``local`` (more than one: each in a subprocess) and
+    ``submitit-local``; SLURM throttles by ``cluster.array_parallelism``. ``run_fn`` replaces
+    :func:`dimreturn.train.run` (it must be picklable for the subprocess and cluster
+    executors). ``compilation_cache``: a directory, None for
+    :func:`~dimreturn.compile_cache.default_cache_dir`, False for none. ``wait=False`` returns
+    once a SLURM array is submitted. ``deadline``: a ``clock()`` time (default: ``time.time``)
+    by which the started runs are expected to end; runs that do not fit, and runs without an
+    estimate, are left out and listed in the summary (:mod:`dimreturn.plan`). ``estimate``:
+    the cost table (default :func:`dimreturn.costs.estimate`). Prints and returns the
     :class:`Summary`.
     """
     if executor not in EXECUTORS:
         raise ValueError(f"executor {executor!r} is not allowed; allowed: {', '.join(EXECUTORS)}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs = {jobs!r} is not allowed; allowed: an integer >= 1")
-    grid = get_grid(grid)
-    plan = grid.resolve(budget, envs=envs, horizons=horizons, methods=methods, gammas=gammas, seeds=seeds)
+    cluster = cluster or ClusterOptions()
     started = time.monotonic()
     store = Store(results)
-    skipped = [c for c in plan.configs if store.has(c)]
-    todo = [c for c in plan.configs if c.key not in {s.key for s in skipped}]
+    skipped = [c for c in configs if store.has(c)]
+    todo = [c for c in configs if c.key not in {s.key for s in skipped}]
+    slots = cluster.array_parallelism if executor == "slurm" else jobs
+    plan = plan_deadline(todo, estimate or default_estimate, slots, deadline, clock())
     # An absolute store path: cluster tasks may start in another working directory.
     task = functools.partial(run_and_store, results=str(store.root.resolve()), run_fn=run_fn,
                              compilation_cache=compilation_cache)
-    if not todo:
-        outcomes = iter(())
-    elif executor == "local":
-        outcomes = _in_process(todo, task, progress) if jobs == 1 else _in_subprocesses(todo, task, jobs, store)
-    else:
-        outcomes = _on_submitit(todo, task, "slurm" if executor == "slurm" else "local",
-                                cluster or ClusterOptions(), f"dimreturn-{grid.name}-{budget}", jobs, store, wait)
+    queue = None
+    if executor == "local":
+        queue = Queue(todo, plan.seconds, deadline)
+        outcomes = (_in_process(queue, task, progress, clock) if jobs == 1
+                    else _in_subprocesses(queue, task, jobs, store, clock))
+    else:  # submitit cannot ask when a slot frees: the simulated schedule selects up front
+        outcomes = _on_submitit(plan.order, task, "slurm" if executor == "slurm" else "local", cluster,
+                                f"dimreturn-{name}-{budget}", jobs, store, wait)
 
     finished = []
-    with tqdm(total=len(todo), desc=f"{grid.name} @ {budget}", unit="run", disable=not progress or not todo,
-              position=0) as bar:
+    bar = _Progress(plan, queue, f"{name} @ {budget}", disable=not progress or not plan.order)
+    with _sigterm_raises(), contextlib.closing(outcomes), contextlib.closing(bar):
         for outcome in outcomes:
             finished.append(outcome)
-            bar.set_postfix_str(f"{sum(o.status == 'failed' for o in finished)} failed", refresh=False)
-            bar.update()
+            bar.advance(outcome)
+    left = queue.left if queue is not None else plan.left_out + (plan.unknown if deadline is not None else [])
     stored_diverged = [(describe(c), fate) for c in skipped
                        for fate in store.provenance(c)["seeds"] if fate["status"] != "ok"]
-    summary = Summary(grid.name, budget, executor, list(plan.configs), skipped, finished, stored_diverged,
-                      list(store.quarantined), list(plan.dropped), time.monotonic() - started)
+    summary = Summary(name, budget, executor, list(configs), skipped, finished, stored_diverged,
+                      list(store.quarantined), list(dropped), time.monotonic() - started,
+                      [(c, plan.seconds[c.key]) for c in left])
     if verbose:
         print(summary, flush=True)
     return summary
 
 
+def dry_run(grid: str | Grid, budget: str, results: str | Path, *, jobs: int = 1, deadline: float | None = None,
+            estimate: Estimator | None = None, now: float | None = None, **overrides) -> str:
+    """The report of ``sweep --dry-run``: a line per config (stored; or missing, with its
+    estimate and when the plan starts it at ``jobs``, or that the deadline leaves it out), what
+    the budget drops, and the plan's summary line (:meth:`~dimreturn.plan.Plan.summary`)."""
+    grid = get_grid(grid)
+    resolved = grid.resolve(budget, **overrides)
+    store = Store(results)
+    missing = [c for c in resolved.configs if not store.has(c)]
+    missing_keys = {c.key for c in missing}
+    plan = plan_deadline(missing, estimate or default_estimate, jobs, deadline, time.time() if now is None else now)
+    starts = {p.config.key: p.start - plan.now for p in plan.started}
+    lines = []
+    for config in resolved.configs:
+        if config.key not in missing_keys:
+            lines.append(f"stored   {describe(config)}")
+            continue
+        seconds = plan.seconds[config.key]
+        fate = "no estimate" if seconds is None else f"estimated {hours(seconds)}"
+        if config.key in starts:
+            fate += f", starts at +{hours(starts[config.key])}"
+        elif deadline is not None:
+            fate += ": not started under a deadline" if seconds is None else ", left out for the deadline"
+        lines.append(f"missing  {describe(config)}  ({fate})")
+    lines += resolved.dropped
+    runs = len(resolved.configs)
+    lines.append(f"{grid.name} at {budget}: {plan.summary(runs, runs - len(missing))}")
+    return "\n".join(lines)
+
+
 # ----- command line ----------------------------------------------------------------------------
-def _import_run_fn(spec: str) -> RunFn:
+def import_function(spec: str, option: str) -> Callable:
+    """The function ``MODULE:FUNCTION`` names (the hidden ``--run-fn``/``--estimate-fn`` options:
+    tests, other trainers and cost tables)."""
     module, _, name = spec.partition(":")
     if not module or not name:
-        raise ValueError(f"--run-fn {spec!r}: expected MODULE:FUNCTION")
+        raise ValueError(f"{option} {spec!r}: expected MODULE:FUNCTION")
     return getattr(importlib.import_module(module), name)
+
+
+def add_plan_options(p: argparse.ArgumentParser, jobs_default: int, jobs_help: str) -> None:
+    """``--jobs``, ``--hours``, ``--dry-run`` and the hidden ``--run-fn``/``--estimate-fn``: the
+    options ``dimreturn sweep`` and ``python -m dimreturn.book`` share."""
+    p.add_argument("--jobs", type=parse_jobs, default=jobs_default, help=jobs_help)
+    p.add_argument("--hours", type=parse_hours, metavar="H",
+                   help="a deadline H hours from now: start only runs whose estimate ends by it, longest first; "
+                        "runs without an estimate are not started")
+    p.add_argument("--dry-run", action="store_true",
+                   help="list what is stored, what is missing and its estimated hours at --jobs; run nothing")
+    p.add_argument("--run-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other trainers
+    p.add_argument("--estimate-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other cost tables
+
+
+def plan_arguments(args: argparse.Namespace, now: float) -> dict[str, Any]:
+    """``run_fn``, ``estimate`` and ``deadline`` (``--hours`` after ``now``, a ``time.time()``)
+    from the options of :func:`add_plan_options`."""
+    return dict(run_fn=import_function(args.run_fn, "--run-fn") if args.run_fn else None,
+                estimate=import_function(args.estimate_fn, "--estimate-fn") if args.estimate_fn else None,
+                deadline=None if args.hours is None else now + args.hours * 3600)
 
 
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     """Mount ``sweep`` on a CLI's subparsers (``dimreturn sweep GRID --budget B ...``)."""
     p = subparsers.add_parser(
         "sweep", help="run a named grid of the paper into the results store",
-        description="Run every config of a named grid at a budget that the results store lacks. "
-                    "A killed sweep resumes when started again.")
+        description="Run every config of a named grid at a budget that the results store lacks, longest "
+                    "estimate first. A killed sweep resumes when started again.")
     p.add_argument("grid", choices=list(GRIDS), help="the figure's grid")
     p.add_argument("--budget", choices=BUDGET_NAMES, default="quick", help="default: quick")
     p.add_argument("--executor", choices=EXECUTORS, default="local", help="default: local")
     p.add_argument("--results", default="results", help="results store directory (default: results)")
-    p.add_argument("--jobs", type=int, default=1,
-                   help="runs at a time (local: >1 runs each in a subprocess; submitit-local: processes)")
+    add_plan_options(p, 1, "runs at a time (local: >1 runs each in a subprocess; submitit-local: processes)")
     p.add_argument("--envs", nargs="+", help="only these envs of the grid")
     p.add_argument("--horizons", nargs="+", type=int, help="only these horizons of the grid")
     p.add_argument("--methods", nargs="+", help="only these methods of the grid (e.g. ce-oracle retrace)")
     p.add_argument("--gammas", nargs="+", type=float, help="only these discount factors of the grid")
     p.add_argument("--seeds", type=int, help="seeds per run instead of the budget's")
-    p.add_argument("--dry-run", action="store_true", help="list the runs and what is stored, run nothing")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--jax-cache", metavar="DIR",
                        help="persistent compilation cache (default: $DIMRETURN_JAX_CACHE or ~/.cache/dimreturn/jax)")
@@ -430,33 +595,34 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     c.add_argument("--timeout-min", type=int, default=ClusterOptions.timeout_min)
     c.add_argument("--array-parallelism", type=int, default=ClusterOptions.array_parallelism)
     c.add_argument("--no-wait", action="store_true", help="return once the job array is submitted")
-    p.add_argument("--run-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other trainers
     p.set_defaults(func=sweep_main)
     return p
 
 
 def sweep_main(args: argparse.Namespace) -> int:
-    """Run ``dimreturn sweep``; 0 if every run is stored, 1 if some failed, 2 for bad arguments."""
+    """Run ``dimreturn sweep``; 0 if no run failed, 1 if some failed, 2 for bad arguments, 130
+    when interrupted (143 for SIGTERM)."""
     overrides = dict(envs=args.envs, horizons=args.horizons, methods=args.methods, gammas=args.gammas,
                      seeds=args.seeds)
+    now = time.time()
     try:
+        planning = plan_arguments(args, now)
         if args.dry_run:
-            plan = get_grid(args.grid).resolve(args.budget, **overrides)
-            store = Store(args.results)
-            for config in plan.configs:
-                print(f"{'stored ' if store.has(config) else 'missing'}  {describe(config)}")
-            print("\n".join(plan.dropped))
+            print(dry_run(args.grid, args.budget, args.results, jobs=args.jobs, deadline=planning["deadline"],
+                          estimate=planning["estimate"], now=now, **overrides))
             return 0
         cluster = ClusterOptions(partition=args.partition, gpus_per_task=args.gpus_per_task,
                                  cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
                                  timeout_min=args.timeout_min, array_parallelism=args.array_parallelism)
         summary = sweep(args.grid, args.budget, executor=args.executor, results=args.results, jobs=args.jobs,
-                        run_fn=_import_run_fn(args.run_fn) if args.run_fn else None,
                         compilation_cache=False if args.no_jax_cache else args.jax_cache,
-                        cluster=cluster, wait=not args.no_wait, **overrides)
+                        cluster=cluster, wait=not args.no_wait, **planning, **overrides)
     except ValueError as error:
         print(f"dimreturn sweep: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("dimreturn sweep: interrupted; what finished is stored, the same sweep resumes", file=sys.stderr)
+        return 130
     return 0 if summary.ok else 1
 
 

@@ -1,0 +1,203 @@
+"""Planning runs with their estimated costs: what the missing runs take on ``jobs`` parallel
+slots, and which of them fit a deadline.
+
+Estimates come from :func:`dimreturn.costs.estimate` (runs measured on this machine). Every
+function here takes the estimator as an argument, an :data:`Estimator`, so that tests pass a
+fake cost table.
+
+One scheduling rule serves the dry runs, the progress bar and the executors, :class:`Queue`:
+runs are taken longest first, and a slot free at time ``t`` takes the longest remaining run
+that ends by the deadline (``t + estimate <= deadline``), skipping those that do not fit. A
+run without an estimate is never started under a deadline (nothing says it would end in
+time); without a deadline such runs go last. :func:`plan_deadline` simulates ``jobs`` slots
+with the queue from ``now``. The local executor asks the same queue at the real clock each
+time a slot frees, so the real finishing times replace the simulated ones: a run that ends
+early leaves room for a run the simulation left out.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable, Mapping, Optional, Sequence
+
+from dimreturn.config import Config
+
+if TYPE_CHECKING:
+    from dimreturn.costs import Estimate
+
+#: ``estimate(config) -> Estimate | None``; None: no measurement covers the config.
+Estimator = Callable[[Config], Optional["Estimate"]]
+
+
+def default_estimate(config: Config) -> Estimate | None:
+    """:func:`dimreturn.costs.estimate` with the committed cost table, imported when first called."""
+    from dimreturn import costs
+
+    return costs.estimate(config)
+
+
+def seconds_of(configs: Sequence[Config], estimate: Estimator) -> dict[str, float | None]:
+    """Each config's estimated wall time in seconds (compile and run), None where unknown."""
+    out = {}
+    for config in configs:
+        e = estimate(config)
+        out[config.key] = None if e is None else float(e.total_s)
+    return out
+
+
+class Queue:
+    """The runs left to start, longest estimate first; :meth:`take` is the scheduling rule.
+
+    ``seconds``: estimated seconds per config key (None: unknown). ``deadline``: a time on the
+    clock the caller passes to :meth:`take` (None: no deadline). Ties keep the given order.
+    """
+
+    def __init__(self, todo: Sequence[Config], seconds: Mapping[str, float | None], deadline: float | None = None):
+        self.seconds = seconds
+        self.deadline = deadline
+        self.known = sorted((c for c in todo if seconds[c.key] is not None), key=lambda c: -seconds[c.key])
+        self.unknown = [c for c in todo if seconds[c.key] is None]
+        self.started: list[Config] = []
+
+    def take(self, now: float) -> Config | None:
+        """The run a slot free at ``now`` starts, or None: nothing left that ends by the deadline."""
+        for i, config in enumerate(self.known):
+            if self.deadline is None or now + self.seconds[config.key] <= self.deadline:
+                return self._start(self.known.pop(i))
+        if self.deadline is None and self.unknown:
+            return self._start(self.unknown.pop(0))
+        return None
+
+    def _start(self, config: Config) -> Config:
+        self.started.append(config)
+        return config
+
+    @property
+    def left(self) -> list[Config]:
+        """What was not started: the runs that no longer fit, then those without an estimate."""
+        return self.known + self.unknown
+
+
+@dataclass(frozen=True)
+class Planned:
+    """A run of a plan: when its slot starts it and when it is expected to end."""
+
+    config: Config
+    start: float
+    end: float
+
+
+@dataclass
+class Plan:
+    """What :func:`plan_deadline` expects: the runs started (in start order), the runs left out
+    because they do not fit the deadline, the runs without an estimate (started last without
+    a deadline, not started with one)."""
+
+    jobs: int
+    now: float
+    deadline: float | None
+    seconds: dict[str, float | None]
+    started: list[Planned] = field(default_factory=list)
+    left_out: list[Config] = field(default_factory=list)
+    unknown: list[Config] = field(default_factory=list)
+
+    @property
+    def order(self) -> list[Config]:
+        """The configs an executor runs, in the order it starts them."""
+        return [p.config for p in self.started] + (self.unknown if self.deadline is None else [])
+
+    @property
+    def wall_s(self) -> float:
+        """Seconds from ``now`` until the last estimated run ends (runs without an estimate aside)."""
+        return max((p.end for p in self.started), default=self.now) - self.now
+
+    @property
+    def job_s(self) -> float:
+        """Estimated seconds of all started runs together (the job-hours, in seconds)."""
+        return sum(p.end - p.start for p in self.started)
+
+    def summary(self, runs: int | None = None, stored: int | None = None) -> str:
+        """One line: how many runs are missing and what they take; ``runs``/``stored`` prefix the
+        grid's counts. With a deadline, what fits it and what is left out."""
+        n = len(self.started) + len(self.left_out) + len(self.unknown)
+        head = f"{n} missing" if runs is None else f"{runs} run{'s' * (runs != 1)}, {stored} stored, {n} missing"
+        if n == 0:
+            return head
+        if self.deadline is None:
+            words = []
+            if self.started:
+                of = "" if not self.unknown else f" for {len(self.started)} of them"
+                words.append(f"estimated {hours(self.wall_s)} at --jobs {self.jobs} "
+                             f"({hours(self.job_s, 'job-hours')}){of}")
+            if self.unknown:
+                words.append(f"{len(self.unknown)} without an estimate")
+            return head + ": " + "; ".join(words)
+        words = [f"{len(self.started)} fit the deadline ({hours(self.deadline - self.now)} from now): "
+                 f"{hours(self.wall_s)} at --jobs {self.jobs} ({hours(self.job_s, 'job-hours')})"]
+        if self.left_out:
+            left = sum(self.seconds[c.key] for c in self.left_out)
+            words.append(f"{len(self.left_out)} left out for the deadline ({hours(left, 'job-hours')})")
+        if self.unknown:
+            words.append(f"{len(self.unknown)} not started without an estimate")
+        return head + ": " + "; ".join(words)
+
+
+def plan_deadline(todo: Sequence[Config], estimate: Estimator, jobs: int, deadline: float | None = None,
+                  now: float = 0.0) -> Plan:
+    """Simulate ``jobs`` slots, all free at ``now``, taking runs from a :class:`Queue` until
+    nothing left fits ``deadline`` (a time on the same clock as ``now``; None: no deadline)."""
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs = {jobs!r} is not allowed; allowed: an integer >= 1")
+    seconds = seconds_of(todo, estimate)
+    queue = Queue(todo, seconds, deadline)
+    plan = Plan(jobs, now, deadline, seconds)
+    free = [(now, slot) for slot in range(jobs)]  # (when the slot is free, slot)
+    while free:
+        t, slot = heapq.heappop(free)
+        config = queue.take(t)
+        if config is None:
+            continue  # nothing fits from t on: the slot stays idle
+        if seconds[config.key] is None:  # no deadline, no estimate: runs, but takes no simulated time
+            plan.unknown.append(config)
+            heapq.heappush(free, (t, slot))
+            continue
+        plan.started.append(Planned(config, t, t + seconds[config.key]))
+        heapq.heappush(free, (t + seconds[config.key], slot))
+    plan.left_out = list(queue.known)
+    if deadline is not None:
+        plan.unknown = list(queue.unknown)
+    return plan
+
+
+def hours(seconds: float, unit: str = "h") -> str:
+    """'12.5 h', '0.04 h': hours, with two decimals below a tenth of an hour."""
+    h = seconds / 3600
+    return f"{h:.1f} {unit}" if h >= 0.1 or h == 0 else f"{h:.2f} {unit}"
+
+
+def parse_hours(text: str) -> float:
+    """The value of an ``--hours`` option: a finite number of hours > 0 (argparse type)."""
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number of hours > 0, got {text!r}")
+    return value
+
+
+def parse_jobs(text: str) -> int:
+    """The value of a ``--jobs`` option: an integer >= 1 (argparse type)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
