@@ -56,7 +56,8 @@ def train_compile_s(grid: str, budget: str, index: int) -> float:
     from dimreturn.grids import get_grid
     from dimreturn.train import run
 
-    return float(run(get_grid(grid).configs(budget)[index], progress=False).compile_s)
+    # No checkpoint: a second process would resume the first one's run and report its compile_s.
+    return float(run(get_grid(grid).configs(budget)[index], progress=False, checkpoints=False).compile_s)
 
 
 def child(args) -> None:

@@ -56,6 +56,7 @@ class RunResult:
     compile_s: float
     run_s: float
     extras: dict[str, Any] = field(default_factory=dict)  # e.g. checkpoints for the target analysis
+    attempts: int = 1  # processes the run took: more than one when it resumed from a checkpoint
 
     @property
     def diverged(self) -> list[SeedFate]:

@@ -4,8 +4,9 @@
 
     root/<key>/config.json        the canonical config (Config.to_dict)
     root/<key>/metrics.parquet    tidy curves: seed, step, one column per metric
-    root/<key>/provenance.json    key, schema version, budget, timings, seed fates, code version,
-                                  packages, device (see dimreturn.provenance)
+    root/<key>/provenance.json    key, schema version, budget, timings, attempts (processes
+                                  the run took, see dimreturn.checkpoint), seed fates, code
+                                  version, packages, device (see dimreturn.provenance)
     root/<key>/extras.npz         optional: arrays the run returned in RunResult.extras
     root/.tmp/                    records being written
     root/.corrupt/<key>-<time>/   records that failed validation, moved aside (never deleted)
@@ -153,7 +154,8 @@ class Store:
         prov = record["provenance"]
         return RunResult(config=record["config"], metrics=record["metrics"],
                          seeds=[SeedFate(**s) for s in prov["seeds"]],
-                         compile_s=prov["compile_s"], run_s=prov["run_s"], extras=record["extras"])
+                         compile_s=prov["compile_s"], run_s=prov["run_s"], extras=record["extras"],
+                         attempts=prov.get("attempts", 1))
 
     def provenance(self, config: Config) -> dict[str, Any]:
         """The record's provenance.json (read as is; call :meth:`has` first to validate)."""
@@ -197,7 +199,7 @@ class Store:
         extras = _flatten(result.extras) if result.extras else {}
         prov = dict(provenance or {})
         prov.update(key=key, schema_version=SCHEMA_VERSION, budget=config.budget, method=config.method,
-                    compile_s=float(result.compile_s), run_s=float(result.run_s),
+                    compile_s=float(result.compile_s), run_s=float(result.run_s), attempts=int(result.attempts),
                     seeds=[s.to_dict() for s in result.seeds], extras=sorted(extras))
         prov.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()))
 

@@ -109,8 +109,11 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
 
     Does nothing if a valid record is stored already (a requeued task, a second sweep).
     Exceptions of the run are caught and logged in the store: one bad config stops nothing.
+    Once the record is stored, the run's checkpoint (:mod:`dimreturn.checkpoint`) is removed.
     ``compilation_cache``: a directory, None for the default one, False for none.
     """
+    from dimreturn import checkpoint
+
     store = Store(results)
     if store.has(config):
         return Outcome(config.key, describe(config), "stored")
@@ -121,6 +124,7 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
         if result.config.key != config.key:
             raise ValueError(f"the run function returned a result for config {result.config.key}, not {config.key}")
         store.save(result, provenance.collect())
+        checkpoint.remove(config)
     except Exception as error:
         return _failed(store, config, error)
     return Outcome(config.key, describe(config), "done", diverged=[s.to_dict() for s in result.diverged],
@@ -166,7 +170,13 @@ def _in_subprocesses(todo: Sequence[Config], task: Task, jobs: int, store: Store
 
 
 class ClusterTask:
-    """A submitit task: one config, checkpointable so that a preempted task is requeued."""
+    """A submitit task: one config, checkpointable so that a preempted task is requeued.
+
+    The requeued task runs the same config: the training run resumes from its last checkpoint
+    (:mod:`dimreturn.checkpoint`, in the home directory by default, so on any node of a cluster
+    that shares it; elsewhere set ``DIMRETURN_CHECKPOINTS`` to a shared filesystem), and a
+    record its earlier attempt stored makes it a no-op.
+    """
 
     def __init__(self, task: Task):
         self.task = task
@@ -175,8 +185,7 @@ class ClusterTask:
         return self.task(config, progress=False)
 
     def checkpoint(self, config: Config):
-        # The run is one compiled program without intermediate state to save: resubmitting
-        # the same config is the checkpoint, and the store makes a finished one a no-op.
+        # The run saves its own state as it goes: resubmitting the same config is all there is to do.
         import submitit
 
         return submitit.helpers.DelayedSubmission(self, config)

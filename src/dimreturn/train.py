@@ -4,7 +4,8 @@
 pure functions of one PRNG key per seed, with all seeds ``vmap``-ped into the same program:
 ``start`` (init and warm-up) and ``advance`` (one log interval, a ``lax.scan`` over env steps
 and updates). The host sees the carry once per interval (progress bar, early stop when every
-seed diverged), never per step.
+seed diverged), never per step; at some interval boundaries it saves it, so that a killed run
+resumes (:mod:`dimreturn.checkpoint`).
 
 Per interval and seed: ``steps_per_interval`` vectorised env steps, each followed by
 ``num_envs * updates_per_step`` gradient updates (one per collected transition), then an
@@ -16,6 +17,7 @@ interval's start, where it stays (:meth:`Train.interval`); the other seeds run o
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -27,6 +29,7 @@ import pandas as pd
 from flax import struct
 
 from dimreturn import envs, replay as rb
+from dimreturn.checkpoint import Checkpoint
 from dimreturn.config import Config
 from dimreturn.envs.base import Env, EnvState, tree_where
 from dimreturn.models import Oracle
@@ -334,23 +337,39 @@ class Train:
         advance = jax.jit(self.advance, donate_argnums=0).trace(traced.out_info).lower().compile(compiler_options)
         return start, advance
 
-    def run(self, seed_offset: int = 0, progress: bool = True) -> RunResult:
-        """Compile, run and collect a :class:`RunResult` (compile and run time measured apart)."""
+    def run(self, seed_offset: int = 0, progress: bool = True, checkpoints: bool | str | os.PathLike = False,
+            checkpoint_every_s: float | None = None) -> RunResult:
+        """Compile, run and collect a :class:`RunResult` (compile and run time measured apart).
+
+        ``checkpoints``: True or a directory resumes from and saves to the run's checkpoint
+        (:meth:`dimreturn.checkpoint.Checkpoint.of`). Off by default here, unlike :func:`run`:
+        a ``Train`` may hold an env or model that its config does not name (tests, benchmarks),
+        which a checkpoint's fingerprint cannot tell apart, and benchmarks time this.
+        """
         keys = self.keys(seed_offset)
         t0 = time.perf_counter()
         executables = self.compile(keys)
         compile_s = time.perf_counter() - t0
-        return self.execute(executables, keys, seed_offset, compile_s, progress)[1]
+        checkpoint = Checkpoint.of(self.config, seed_offset, checkpoints, checkpoint_every_s)
+        return self.execute(executables, keys, seed_offset, compile_s, progress, checkpoint)[1]
 
     def keys(self, seed_offset: int = 0) -> jax.Array:
         """One PRNG key per seed: seeds ``seed_offset .. seed_offset + seeds - 1``."""
         return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed_offset, seed_offset + self.config.seeds))
 
     def execute(self, executables, keys: jax.Array, seed_offset: int = 0, compile_s: float = 0.0,
-                progress: bool = False) -> tuple[RunnerState, RunResult]:
+                progress: bool = False, checkpoint: Checkpoint | None = None) -> tuple[RunnerState, RunResult]:
         """Run the compiled ``(start, advance)`` of :meth:`compile` from ``keys``: the loop over
         log intervals (progress bar, early stop once every seed diverged), timed; the final
-        state and the record."""
+        state and the record.
+
+        With a ``checkpoint``, a saved state of this run is resumed instead of calling ``start``
+        (its intervals' metrics come first), and the state is saved whenever
+        :meth:`~dimreturn.checkpoint.Checkpoint.due` after an interval: the host sees the state
+        only then. The record's ``run_s`` is summed over the attempts (a killed attempt's time
+        after its last checkpoint is lost with its work), ``compile_s`` is the first attempt's
+        (a resumed attempt mostly reads the compilation cache), ``attempts`` counts them.
+        """
         start, advance = executables
         cfg = self.config
         bar = None
@@ -360,25 +379,35 @@ class Train:
             bar = tqdm(total=cfg.total_steps, desc=f"{cfg.env} {cfg.method} H={cfg.horizon}",
                        unit="step", leave=False, dynamic_ncols=True)
         t0 = time.perf_counter()
-        rs = start(keys)
-        history = []
-        for _ in range(self.schedule.num_intervals):
+        saved = checkpoint.load(start.out_info) if checkpoint is not None else None
+        if saved is None:
+            rs, history, earlier_s, attempts = start(keys), [], 0.0, 1
+        else:
+            shardings = jax.tree_util.tree_map(lambda s: s.sharding, start.out_info)
+            rs, history = jax.device_put(saved.state, shardings), saved.history
+            compile_s, earlier_s, attempts = saved.compile_s, saved.run_s, saved.attempts + 1
+            if bar is not None:
+                bar.n = int(history[-1]["step"].max())
+                bar.refresh()
+        for _ in range(len(history), self.schedule.num_intervals):
+            if np.all(np.asarray(rs.reason) > 0):  # every seed diverged: nothing left to learn
+                break
             rs, metrics = advance(rs)
             metrics = jax.tree_util.tree_map(np.asarray, metrics)
             history.append(metrics)
             if bar is not None:
                 bar.n = int(metrics["step"].max())
                 bar.set_postfix(eval_return=f"{np.nanmean(metrics['eval_return']):.1f}", refresh=True)
-            if np.all(np.asarray(rs.reason) > 0):  # every seed diverged: nothing left to learn
-                break
-        run_s = time.perf_counter() - t0
+            if checkpoint is not None and checkpoint.due():
+                checkpoint.save(rs, history, compile_s, earlier_s + time.perf_counter() - t0, attempts)
+        run_s = earlier_s + time.perf_counter() - t0
         if bar is not None:
             bar.close()
         stacked = {k: np.stack([m[k] for m in history]) for k in history[0]}
-        return rs, self.collect(rs, stacked, compile_s, run_s, seed_offset)
+        return rs, self.collect(rs, stacked, compile_s, run_s, seed_offset, attempts)
 
     def collect(self, final: RunnerState, metrics: dict, compile_s: float, run_s: float,
-                seed_offset: int = 0) -> RunResult:
+                seed_offset: int = 0, attempts: int = 1) -> RunResult:
         reason = np.asarray(final.reason)
         term = np.asarray(final.terminated_at)
         seeds, frames = [], []
@@ -398,9 +427,19 @@ class Train:
         for col in family:  # metrics that do not apply (e.g. alpha for DDPG) are NaN columns
             if col not in table:
                 table[col] = np.nan
-        return RunResult(self.config, table, seeds, compile_s, run_s)
+        return RunResult(self.config, table, seeds, compile_s, run_s, attempts=attempts)
 
 
-def run(config: Config, progress: bool = True, seed_offset: int = 0) -> RunResult:
-    """Train ``config`` (all its seeds in one program) and return its record."""
-    return Train(config).run(seed_offset=seed_offset, progress=progress)
+def run(config: Config, progress: bool = True, seed_offset: int = 0, checkpoints: bool | str | os.PathLike = True,
+        checkpoint_every_s: float | None = None) -> RunResult:
+    """Train ``config`` (all its seeds in one program) and return its record.
+
+    Checkpointed by default (:mod:`dimreturn.checkpoint`): a run of this config and code that
+    was killed resumes from its last checkpoint. The checkpoint stays until it is removed
+    (:func:`dimreturn.checkpoint.remove`; :func:`dimreturn.sweep.run_and_store` does once the
+    record is stored), so calling this again resumes from it too. ``checkpoints``: True for the
+    default directory, a directory, or False for none; ``checkpoint_every_s``: seconds of
+    compute between checkpoints (default :data:`dimreturn.checkpoint.EVERY_S`; 0: every interval).
+    """
+    return Train(config).run(seed_offset=seed_offset, progress=progress, checkpoints=checkpoints,
+                             checkpoint_every_s=checkpoint_every_s)

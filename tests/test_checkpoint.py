@@ -1,0 +1,198 @@
+"""Checkpoint and resume (dimreturn.checkpoint): a run SIGKILLed at a random moment, or while
+writing a checkpoint, and run again gives the record of an uninterrupted run, bit for bit; a
+checkpoint of another run or code is not resumed; a stored record removes the checkpoint.
+
+The killed runs are real smoke runs in subprocesses (``run_and_store``, as a sweep runs them),
+checkpointing after every interval; they read the programs this module's reference runs compiled
+from the session's compilation cache.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from dimreturn import checkpoint, replay as rb, train
+from dimreturn.checkpoint import Checkpoint
+from dimreturn.config import Config
+from dimreturn.store import Store
+from dimreturn.sweep import run_and_store
+
+# More intervals than the smoke budget's two, so that a kill lands between checkpoints. The DQN
+# run's replay (32 rows) wraps around; the SAC run's (256 rows) stays partly filled.
+SAC = Config("inverted_pendulum", budget="smoke", num_evals=12, total_steps=32 + 12 * 16)
+DQN = Config("breakout", agent="dqn", budget="smoke", max_replay=32, num_evals=8, total_steps=32 + 8 * 16)
+
+DRIVER = """
+import json, sys
+from dimreturn.config import Config
+from dimreturn.sweep import run_and_store
+outcome = run_and_store(Config.from_dict(json.loads(sys.argv[1])), sys.argv[2])
+print(outcome.status, outcome.error)
+"""
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """The uninterrupted run of a config, without checkpoints (each config run once)."""
+    runs = {}
+
+    def of(config: Config):
+        if config.key not in runs:
+            runs[config.key] = train.run(config, progress=False, checkpoints=False)
+        return runs[config.key]
+
+    return of
+
+
+class Run:
+    """``run_and_store`` of one config in a subprocess, checkpointing after every interval."""
+
+    def __init__(self, config: Config, tmp_path: Path, **env: str):
+        self.config, self.results = config, tmp_path / "results"
+        self.checkpoints = tmp_path / "checkpoints"
+        self.file = checkpoint.directory(config, root=self.checkpoints) / checkpoint.FILE
+        self.log = tmp_path / "run.log"
+        self.env = {**os.environ, checkpoint.ROOT_ENV: str(self.checkpoints), checkpoint.EVERY_ENV: "0", **env}
+        self.process = None
+
+    def start(self) -> "Run":
+        with open(self.log, "a") as log:
+            self.process = subprocess.Popen([sys.executable, "-c", DRIVER, self.config.to_json(), str(self.results)],
+                                            env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        return self
+
+    def wait_for(self, condition, timeout: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert self.process.poll() is None, f"the run ended first:\n{self.log.read_text()}"
+            assert time.monotonic() < deadline, "timed out"
+            time.sleep(0.01)
+
+    def kill(self) -> None:
+        self.process.send_signal(signal.SIGKILL)
+        assert self.process.wait() == -signal.SIGKILL, f"the run ended before the kill:\n{self.log.read_text()}"
+
+    def finish(self):
+        """Run to the end in a fresh process; the stored record."""
+        self.env.pop(checkpoint.PAUSE_ENV, None)
+        assert self.start().process.wait(timeout=600) == 0, self.log.read_text()
+        return Store(self.results).load(self.config)
+
+    def saved(self) -> dict:
+        with np.load(self.file) as f:
+            return json.loads(str(f["meta"]))
+
+
+def assert_same_record(stored, ref) -> None:
+    pd.testing.assert_frame_equal(stored.metrics, ref.metrics, check_exact=True)
+    assert [s.to_dict() for s in stored.seeds] == [s.to_dict() for s in ref.seeds]
+
+
+@pytest.mark.parametrize("config", [SAC, DQN], ids=["sac", "dqn"])
+def test_a_run_killed_at_a_random_moment_resumes_bit_identical(tmp_path, reference, config):
+    ref = reference(config)
+    run = Run(config, tmp_path).start()
+    run.wait_for(run.file.exists)
+    first, t = run.saved()["interval"], time.monotonic()
+    run.wait_for(lambda: run.saved()["interval"] > first)
+    # Somewhere in the intervals after the second checkpoint, a few before the end at this speed.
+    delay = random.uniform(0.0, (time.monotonic() - t) * (config.num_evals - first - 3))
+    time.sleep(delay)
+    run.kill()
+    saved = run.saved()
+    assert 2 <= saved["interval"] < config.num_evals, (delay, saved)
+    assert not Store(run.results).has(config)
+
+    stored = run.finish()
+    assert_same_record(stored, ref)
+    assert stored.attempts == 2 and "not resumed" not in run.log.read_text()
+    assert Store(run.results).provenance(config)["attempts"] == 2
+    assert not run.file.parent.exists()  # removed once the record was stored
+
+
+def test_a_kill_while_a_checkpoint_is_written_leaves_the_previous_one(tmp_path, reference):
+    ref = reference(SAC)
+    run = Run(SAC, tmp_path, **{checkpoint.PAUSE_ENV: "2"}).start()
+    pending = lambda: list(run.file.parent.glob(f".{checkpoint.FILE}.*.tmp"))  # noqa: E731
+    run.wait_for(lambda: run.file.exists() and pending())  # the second save, between its write and rename
+    time.sleep(0.5)
+    run.kill()
+    assert pending() and run.saved()["interval"] == 1
+
+    stored = run.finish()
+    assert_same_record(stored, ref)
+    assert stored.attempts == 2 and "not resumed" not in run.log.read_text()
+
+
+def _state(rows: int) -> dict:
+    """A small stand-in for a RunnerState: two seeds, a replay of 8 rows with ``rows`` written."""
+    example = {"obs": jnp.zeros((2, 3)), "done": jnp.zeros((2,), bool)}
+    replay = rb.init(example, capacity=8)
+    for t in range(rows):
+        replay = rb.add(replay, {"obs": jnp.full((2, 3), t + 0.5), "done": jnp.ones((2,), bool)})
+    seeds = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), replay)
+    seeds = seeds.replace(data=seeds.data.at[1, :rows].add(1))  # seeds differ in what they wrote
+    return {"replay": seeds, "key": jax.random.split(jax.random.PRNGKey(0), 2), "step": jnp.array([rows, rows])}
+
+
+def test_a_checkpoint_reads_back_bit_for_bit_with_the_replay_trimmed(tmp_path):
+    state = _state(rows=3)
+    template = jax.eval_shape(lambda: state)
+    history = [{"step": np.array([3, 3]), "eval_return": np.array([1.5, np.nan], np.float32)}]
+    where = Checkpoint(tmp_path / "run", {"key": "a"})
+    where.save(state, history, compile_s=2.0, run_s=3.0, attempts=1)
+    with np.load(where.path) as f:
+        stored = [f[k] for k in f.files if k.startswith("state/")]
+    assert any(x.shape[1:] == (3, 2, 4) for x in stored)  # only the 3 written rows of [seeds, rows, envs, width]
+
+    saved = where.load(template)
+    for a, b in zip(jax.tree_util.tree_leaves(saved.state), jax.tree_util.tree_leaves(state)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    np.testing.assert_array_equal(saved.history[0]["eval_return"], history[0]["eval_return"])
+    assert (saved.compile_s, saved.run_s, saved.attempts) == (2.0, 3.0, 1)
+
+
+def test_a_checkpoint_of_another_run_or_code_is_removed_not_resumed(tmp_path):
+    state = _state(rows=8)
+    template = jax.eval_shape(lambda: state)
+    history = [{"step": np.array([8, 8])}]
+    Checkpoint(tmp_path / "run", {"key": "a", "source": "old"}).save(state, history, 1.0, 1.0, 1)
+    other = Checkpoint(tmp_path / "run", {"key": "a", "source": "new"})
+    with pytest.warns(UserWarning, match="differs in source"):
+        assert other.load(template) is None
+    assert not (tmp_path / "run").exists()
+    # Another seed offset is another run: another directory, and another fingerprint.
+    assert checkpoint.directory(SAC, 1, tmp_path) != checkpoint.directory(SAC, 0, tmp_path)
+    assert checkpoint.fingerprint(SAC, 1) != checkpoint.fingerprint(SAC, 0)
+
+
+def test_run_and_store_removes_the_checkpoint_once_the_record_is_stored(tmp_path, monkeypatch):
+    from sweep_fakes import fake_result
+
+    monkeypatch.setenv(checkpoint.ROOT_ENV, str(tmp_path / "checkpoints"))
+    where = checkpoint.directory(SAC)
+
+    def run_fn(config, progress=False, fail=False):
+        Checkpoint.of(config).save(_state(rows=1), [{"step": np.array([1, 1])}], 1.0, 1.0, 1)
+        if fail:
+            raise RuntimeError("killed after its checkpoint")
+        return fake_result(config)
+
+    failed = run_and_store(SAC, tmp_path / "results", run_fn=lambda c, progress: run_fn(c, fail=True),
+                           compilation_cache=False)
+    assert failed.status == "failed" and (where / checkpoint.FILE).exists()  # kept for the rerun
+    done = run_and_store(SAC, tmp_path / "results", run_fn=run_fn, compilation_cache=False)
+    assert done.status == "done" and not where.exists()
