@@ -39,19 +39,30 @@ def test_a_probed_kind_is_its_probe_scaled_to_the_schedule_and_the_seeds():
 
 
 def test_other_horizons_lie_on_the_line_through_the_familys_probes():
-    table = CostTable([probe(ce(1), step_s=0.02, compile_s=20.0), probe(ce(5), step_s=0.06, compile_s=40.0),
-                       probe(Config("inverted_pendulum", budget="quick"), step_s=0.005)])
+    table = CostTable([probe(ce(1), step_s=0.02, compile_s=20.0), probe(ce(5), step_s=0.06, compile_s=40.0)])
     three = table.estimate(ce(3))
     assert three.source == "fitted"
     assert three.compile_s == pytest.approx(30.0)
     sch = schedule(ce(3))
     assert three.run_s == pytest.approx(2.0 + sch.num_intervals * (sch.steps_per_interval * 0.04 + 0.5))
     assert table.estimate(ce(10)).compile_s == pytest.approx(65.0)  # extrapolated
-    # No probe of the family (Retrace), or one only (no line): no estimate.
+    # No probe of the family (Retrace): no estimate.
     assert table.estimate(Config("inverted_pendulum", expansion="retrace", horizon=3, budget="quick")) is None
-    assert CostTable([probe(ce(1), 0.02)]).estimate(ce(3)) is None
     # Particles are a family of their own: their cost is not proportional to their number.
     assert table.estimate(ce(3, particles=5)) is None
+
+
+def test_one_probe_and_the_plain_agent_make_a_line():
+    plain = Config("inverted_pendulum", budget="quick")
+    table = CostTable([probe(plain, step_s=0.01, compile_s=10.0), probe(ce(5), step_s=0.06, compile_s=40.0)])
+    three = table.estimate(ce(3))
+    sch = schedule(ce(3))
+    assert three.source == "fitted" and three.compile_s == pytest.approx(40.0)  # the one probe's compile
+    assert three.run_s == pytest.approx(2.0 + sch.num_intervals * (sch.steps_per_interval * 0.04 + 0.5))
+    assert CostTable([probe(ce(5), 0.06)]).estimate(ce(3)) is None  # one point is no line
+    # The plain agent of another env or agent is not the line's start.
+    other = CostTable([probe(Config("cartpole_swingup", budget="quick"), 0.01), probe(ce(5), 0.06)])
+    assert other.estimate(ce(3)) is None
 
 
 def test_the_probe_set_estimates_every_config_of_the_quick_budget():
@@ -61,9 +72,9 @@ def test_the_probe_set_estimates_every_config_of_the_quick_budget():
     table = CostTable([probe(c, step_s=0.01 * (1 + c.horizon)) for c in chosen])
     assert all(table.estimate(c) is not None for c in configs)
     assert len(chosen) < len(configs)
-    fams = {family(c) for c in configs if c.horizon}
-    assert all(sum(family(p) == f and p.horizon > 0 for p in chosen) == 2 for f in fams
-               if len({c.horizon for c in configs if family(c) == f}) >= 2)
+    for f in {family(c) for c in configs if c.horizon}:  # each family once, at its largest horizon
+        probed = [p.horizon for p in chosen if family(p) == f]
+        assert probed == [max(c.horizon for c in configs if family(c) == f)]
 
 
 def test_the_check_against_whole_runs_states_the_error():

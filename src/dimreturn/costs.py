@@ -17,13 +17,15 @@ estimates any config from them:
 * a config whose kind (env, agent, method, particles, target analysis, horizon) was probed: its
   own probe, scaled to its schedule (``start + num_intervals * (steps_per_interval * step +
   eval)``) and linearly to its seed count (the seeds are vmapped in one program);
-* another horizon of a probed family (the kind without the horizon): ``step`` and the compile on
-  a line in the horizon through the family's probes with H > 0 (a target's cost grows with the
-  model steps it takes), the start and the evaluation of the nearest probe. Particles are part
-  of the family: they are vmapped too, so their cost is not proportional to their number.
+* another horizon of a probed family (the kind without the horizon): ``step`` on a line in the
+  horizon through the family's probes and the plain agent's (H = 0; a target's cost grows with
+  the model steps it takes), the compile on a line through the family's probes (or the one
+  probe's: it is mostly the expansion's machinery), the start and the evaluation of the nearest
+  probe. Particles are part of the family: they are vmapped too, so their cost is not
+  proportional to their number.
 
 ``python -m dimreturn.costs measure --budget quick`` probes what the table lacks (each family's
-smallest and largest horizon, each env's plain agent); ``report`` writes ``costs.md``: the
+largest horizon, each plain agent); ``report`` writes ``costs.md``: the
 probes, the estimate of every config of the budget, and the estimates checked against the whole
 runs of a results store (their recorded compile and run seconds), with the error.
 """
@@ -83,6 +85,11 @@ def family(config: Config) -> tuple:
 def kind(config: Config) -> tuple:
     """What one probe stands for: the family and the horizon."""
     return family(config) + (config.horizon,)
+
+
+def _plain_kind(config: Config) -> tuple:
+    """The kind of ``config``'s agent at H = 0 (no expansion, one particle)."""
+    return (config.env, config.agent, config.agent, 1, config.target_analysis is not None, 0)
 
 
 @dataclass
@@ -208,18 +215,26 @@ class CostTable:
 
     def estimate(self, config: Config) -> Estimate | None:
         """``config``'s compile and run job-seconds on the table's machine, or None (no probe of its
-        family, or one probe only and another horizon)."""
-        exact = self._by_kind().get(kind(config))
+        family, or no line through it)."""
+        by_kind = self._by_kind()
+        exact = by_kind.get(kind(config))
         if exact is not None:
             return Estimate(exact.compile_cpu_s, _run_s(config, exact, exact.step_cpu_s), "measured")
-        fam = [p for p in self.probes.values() if family(p.cfg) == family(config)]
-        expanded = [p for p in fam if p.cfg.horizon > 0]
-        if len(expanded) < 2 or config.horizon == 0:
+        expanded = [p for p in self.probes.values() if family(p.cfg) == family(config) and p.cfg.horizon > 0]
+        if not expanded or config.horizon == 0:
             return None
         nearest = min(expanded, key=lambda p: abs(p.cfg.horizon - config.horizon))
-        step_s = _line([(p.cfg.horizon, p.step_cpu_s / _seed_scale(p.cfg, nearest.cfg)) for p in expanded],
-                       config.horizon)
-        compile_s = _line([(p.cfg.horizon, p.compile_cpu_s) for p in expanded], config.horizon)
+        points = [(p.cfg.horizon, p.step_cpu_s / _seed_scale(p.cfg, nearest.cfg)) for p in expanded]
+        plain = by_kind.get(_plain_kind(config))  # the same agent at H = 0: the line's start
+        if plain is not None:
+            points.append((0, plain.step_cpu_s / _seed_scale(plain.cfg, nearest.cfg)))
+        if len(points) < 2:
+            return None
+        step_s = _line(points, config.horizon)
+        # The compile is mostly the expansion's machinery, not its length: a line through the
+        # family's own probes, or the one probe's.
+        compile_s = (_line([(p.cfg.horizon, p.compile_cpu_s) for p in expanded], config.horizon)
+                     if len(expanded) >= 2 else expanded[0].compile_cpu_s)
         return Estimate(compile_s, _run_s(config, nearest, step_s), "fitted")
 
     def check(self, runs: Sequence[tuple[Config, float, float]]) -> list[dict]:
@@ -280,19 +295,17 @@ def budget_configs(budget: str) -> list[Config]:
 
 
 def probe_set(configs: Sequence[Config]) -> list[Config]:
-    """The configs to time so that every one of ``configs`` is estimated: each family's smallest and
-    largest H > 0 (a line through them), and every H = 0 run. Ordered cheap first."""
+    """The configs to time so that every one of ``configs`` is estimated: every H = 0 kind and each
+    family's largest horizon (the line through the plain agent and it). Ordered cheap first."""
     chosen: dict[tuple, Config] = {}
-    families: dict[tuple, list[Config]] = {}
+    largest: dict[tuple, Config] = {}
     for c in configs:
         if c.horizon == 0:
             chosen.setdefault(kind(c), c)
-        else:
-            families.setdefault(family(c), []).append(c)
-    for members in families.values():
-        by_h = sorted(members, key=lambda c: c.horizon)
-        for c in (by_h[0], by_h[-1]):
-            chosen.setdefault(kind(c), c)
+        elif family(c) not in largest or c.horizon > largest[family(c)].horizon:
+            largest[family(c)] = c
+    for c in largest.values():
+        chosen.setdefault(kind(c), c)
     return sorted(chosen.values(), key=lambda c: (c.discrete, c.horizon * c.particles, c.env, c.method))
 
 
