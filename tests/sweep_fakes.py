@@ -104,3 +104,34 @@ class FakeRun:
         result = fake_result(config, diverge_seed=0 if config.horizon == self.diverge_horizon else None)
         (folder / f"{tag}.end").touch()
         return result
+
+
+def synthetic_run(config: Config, progress: bool = True) -> RunResult:
+    """A record with every metric column a real run of ``config`` logs (the paper-shaped synthetic
+    curves of :mod:`dimreturn.analysis.synthetic`, at the config's schedule and seeds, and the Q3
+    columns for a target-analysis run): executes a budget's pages without training anything."""
+    from dimreturn.analysis import synthetic
+    from dimreturn.records import CONTINUOUS_METRICS, DQN_METRICS
+
+    # The synthetic table stores H = 0 once per agent beside any method's runs: ask for one.
+    method, horizon = (config.method, config.horizon) if config.horizon else (f"{config.agent}-retrace", 1)
+    table = synthetic.learning_curves(envs=(config.env,), methods=(method,), horizons=(horizon,), seeds=config.seeds,
+                                      num_evals=config.num_evals, total_steps={config.env: config.total_steps},
+                                      particles=config.particles, gammas=(config.gamma,),
+                                      rng_seed=int(config.key[:8], 16) % 2**31)
+    table = table[(table["method"] == config.method) & (table["horizon"] == config.horizon)]
+    family = DQN_METRICS if config.discrete else CONTINUOUS_METRICS
+    extra = [c for c in table.columns if c.startswith(("model_", "compounding_error_h"))]
+    metrics = table[["seed", "step", *[c for c in family if c in table], *extra]].reset_index(drop=True)
+    if config.discrete:
+        metrics = metrics.assign(q_mean=metrics["target_mean"], epsilon=0.1)
+    if config.target_analysis is not None:
+        for h in config.target_analysis.horizons:
+            metrics[f"wasserstein_h{h}"] = 5.0 / (1 + h) ** 0.5
+            metrics[f"target_mean_h{h}"] = metrics["eval_return"] / 20
+            metrics[f"target_var_h{h}"] = 1e-2 * (1 + h) ** 2
+        metrics["mc_return_mean"] = metrics["eval_return"] / 20
+        metrics["mc_return_var"] = 1.0
+    metrics = metrics.astype({"seed": "int64", "step": "int64"})
+    return RunResult(config, metrics, [SeedFate(s) for s in range(config.seeds)], compile_s=60.0,
+                     run_s=600.0 * (1 + config.horizon))

@@ -131,6 +131,8 @@ def test_gradient_stats(smoke):
         for ln in ax.get_lines():
             if not ln.get_label().startswith("_"):
                 assert max(ln.get_ydata()) <= 1e2
+    no_ae = F.gradient_stats(smoke[~smoke.method.str.contains("-ae-")], "actor")
+    assert "no actor-expansion runs of SAC" in no_ae.axes[0].texts[0].get_text()
     crit = F.gradient_stats(smoke, "critic", envs=["hopper"], stats=("std",), clip=None)
     assert len(crit.axes) == 2 and "clipped" not in crit._suptitle.get_text()
     sel = F.selected_gradients(smoke, envs=("hopper", "walker2d"))  # walker2d absent: left out
@@ -169,8 +171,9 @@ def test_compounding_error(smoke):
     assert points(right) == ["SAC-CE", "SAC-AE"]
     only_ce = F.compounding_error(smoke[~smoke.method.str.contains("ae")], reps=REPS)
     assert points(only_ce.axes[1]) == ["SAC-CE"]
-    with pytest.raises(ValueError, match="compounding_error"):
-        F.compounding_error(smoke.drop(columns=[c for c in smoke if c.startswith("compounding")]))
+    none = F.compounding_error(smoke.drop(columns=[c for c in smoke if c.startswith("compounding")]))
+    assert "no learned-model runs of SAC" in none.axes[0].texts[0].get_text()
+    assert "no learned-model runs of DDPG" in F.compounding_error(smoke, agent="ddpg").axes[0].texts[0].get_text()
 
 
 def test_save_writes_png_and_pdf(smoke, tmp_path):

@@ -112,6 +112,16 @@ def _no_runs(ax) -> None:
     ax.text(0.5, 0.5, "no runs", transform=ax.transAxes, ha="center", va="center", color="#999999")
 
 
+def unavailable(message: str, title: str) -> matplotlib.figure.Figure:
+    """The figure a page shows where its budget's grid has no run to draw: the figure's place
+    and title, and what is missing, so that a page says what it lacks instead of hiding it."""
+    with plt.rc_context(_STYLE):
+        fig, ax = plt.subplots(figsize=(6.0, 1.4), layout="constrained")
+        ax.set_axis_off()
+        ax.text(0.5, 0.5, message, transform=ax.transAxes, ha="center", va="center", color="#666666", wrap=True)
+    return _finish(fig, title)
+
+
 def _curve(ax, x, centre, lo, hi, alive, colour, label, min_alive, lw=1.3, zorder=2) -> None:
     """A centre line with its band, drawn while ``alive >= min_alive``; an 'x' where it ends early."""
     keep = np.asarray(alive) >= min_alive - 1e-12
@@ -378,8 +388,11 @@ def gradient_stats(table: pd.DataFrame, kind: str = "actor", methods: Sequence[s
         short = "ce" if kind == "critic" else "ae"
         methods = [m for m in (f"{agent}-{short}-oracle", f"{agent}-{short}-ensemble")
                    if m in ag.present_methods(table, agent)]
+    clip_note = f" (values clipped at {clip:.0e})" if clip is not None else ""
+    title = title if title is not None else f"{agent.upper()} {kind} gradients over parameters, IQM over seeds{clip_note}"
     if not methods:
-        raise ValueError(f"no {kind}-gradient runs of {agent} to draw")
+        return unavailable(f"no {'critic' if kind == 'critic' else 'actor'}-expansion runs of {agent.upper()} "
+                           f"in these records", title)
     cols = [f"{kind}_grad_{s}" for s in stats]
     missing = [c for c in cols if c not in table]
     if missing:
@@ -424,9 +437,7 @@ def gradient_stats(table: pd.DataFrame, kind: str = "actor", methods: Sequence[s
                 if r == len(panel_rows) - 1:
                     ax.set_xlabel("env steps")
         _legend(fig, horizons, agent)
-    clip_note = f" (values clipped at {clip:.0e})" if clip is not None else ""
-    return _finish(fig, title if title is not None else
-                   f"{agent.upper()} {kind} gradients over parameters, IQM over seeds{clip_note}")
+    return _finish(fig, title)
 
 
 def selected_gradients(table: pd.DataFrame, envs: Sequence[str] = ("cartpole_swingup", "halfcheetah"), *,
@@ -573,9 +584,11 @@ def compounding_error(table: pd.DataFrame, *, agent: str = "sac", envs: Sequence
     (right)."""
     err_cols = sorted((c for c in table if re.fullmatch(r"compounding_error_h\d+", c)),
                       key=lambda c: int(c.rsplit("h", 1)[1]))
-    if not err_cols:
-        raise ValueError("the table has no compounding_error_h<k> columns (logged by ensemble runs)")
     ens = table[(table["model"] == "ensemble") & (table["agent"] == agent)]
+    if not err_cols or ens.empty:
+        return unavailable(f"no learned-model runs of {agent.upper()} in these records (their compounding_error_h<k> "
+                           f"columns are what this figure draws)",
+                           title if title is not None else f"{agent.upper()}: model error and its cost")
     envs = _order_envs(ens["env"].unique() if envs is None else envs)
     present = set(ag.present_methods(table, agent))
     if pairs is None:
