@@ -198,3 +198,28 @@ def test_figure_from_a_stored_style_table(smoke):
     t.loc[t.horizon == 0, "method"] = "sac-retrace"
     fig = F.learning_curves_grid(t, reps=REPS)
     assert all(curves(ax) == [f"H={h}" for h in H] for ax in fig.axes)
+
+
+def test_probability_of_improvement_and_performance_profiles(smoke):
+    from dimreturn.analysis import beyond
+
+    fig = F.probability_of_improvement(smoke, reps=REPS)
+    assert [ax.get_title() for ax in fig.axes][:2] == ["SAC-CE (oracle)", "SAC-CE (NN)"]
+    for ax in fig.axes:
+        assert points(ax) == list(beyond.COMPARISONS)
+        assert [t.get_text() for t in ax.get_xticklabels()] == [str(h) for h in H if h > 0]
+    fig = F.performance_profiles(smoke, reps=REPS)
+    assert len(fig.axes) == 5 and all(curves(ax) == [f"H={h}" for h in H] for ax in fig.axes)
+    baseline_only = smoke[smoke.horizon == 0]
+    for fn in (F.probability_of_improvement, F.performance_profiles):
+        assert len(fn(baseline_only, reps=REPS).axes) == 1  # one "no runs" panel
+
+
+def test_cost_of_return(smoke):
+    timing = syn.timings(smoke, device="gpu: NVIDIA H100", flops=True)
+    fig = F.cost_of_return(smoke, timing, reps=REPS)
+    assert len(fig.axes) == 2 and all(ax.get_xscale() == "log" for ax in fig.axes)
+    assert points(fig.axes[0]) == ["CE (oracle)", "CE (NN)", "Retrace", "AE (oracle)", "AE (NN)", "H=0 (SAC)"]
+    assert fig.axes[0].get_title() == "measured on gpu: NVIDIA H100"
+    fig = F.cost_of_return(smoke, timing.drop(columns="flops_per_update"), ["sac-retrace"], reps=REPS)
+    assert len(fig.axes) == 1 and points(fig.axes[0]) == ["Retrace", "H=0 (SAC)"]

@@ -1,6 +1,7 @@
 """Analysis: learning curves to the paper's statistics (:mod:`.aggregate`), figures
-(:mod:`.figures`) and tables (:mod:`.tables`); :mod:`.synthetic` makes tables of the same shape
-for tests and previews."""
+(:mod:`.figures`) and tables (:mod:`.tables`); beyond the paper's figures -- probability of
+improvement, performance profiles, cost, the saturating horizon -- in :mod:`.beyond`;
+:mod:`.synthetic` makes tables of the same shape for tests and previews."""
 
 from dimreturn.analysis.aggregate import (
     DIVERGED_RULES, NEVER_REACHED, aggregate_curves, baseline_rows, budget_steps, default_baseline,

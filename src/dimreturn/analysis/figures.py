@@ -5,7 +5,8 @@ missing methods, envs or horizons are left out (or a panel says "no runs"). Hori
 sequential, colour-blind-safe palette everywhere (viridis, ordered by H over the paper's grid,
 so H = 5 has the same colour in every figure); H = 0, the baseline, is black and drawn on top.
 Each data line carries the label ``"H=<h>"`` (or the series name), reference lines have
-``_``-labels, so a figure can be checked by counting its labelled lines.
+``_``-labels, so a figure can be checked by counting its labelled lines. The last section draws
+what the paper's figures leave open (:mod:`dimreturn.analysis.beyond`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from matplotlib import ticker
 from matplotlib.lines import Line2D
 
 from dimreturn.analysis import aggregate as ag
+from dimreturn.analysis import beyond
 
 ENV_LABELS = {
     "inverted_pendulum": "InvertedPendulum", "cartpole_swingup": "Cartpole SwingUp", "hopper": "Hopper",
@@ -630,4 +632,169 @@ def compounding_error(table: pd.DataFrame, *, agent: str = "sac", envs: Sequence
         ax_g.legend(loc="best", fontsize=7)
         if not pairs:
             _no_runs(ax_g)
+    return _finish(fig, title)
+
+
+# ----- beyond the paper: how sure, at what cost ---------------------------------------------------
+_COMPARISON_STYLE = {beyond.COMPARISONS[0]: ("H over H = 0", OKABE_ITO[0], "o", -0.1),
+                     beyond.COMPARISONS[1]: ("H over the previous H", OKABE_ITO[5], "s", 0.1)}
+
+
+def _method_panels(n: int, width: float = 2.3, height: float = 2.5):
+    fig, axes = plt.subplots(1, max(n, 1), squeeze=False, sharey=True,
+                             figsize=(width * max(n, 1) + 0.5, height), layout="constrained")
+    if n == 0:
+        _no_runs(axes[0, 0])
+    return fig, axes[0]
+
+
+def _log_axis(ax, values) -> None:
+    """A log x axis over the positive ``values``, padded by a factor 1.3, ticks labelled with two
+    significant digits; within less than a decade (no power of ten in view) the minor ticks are
+    labelled too."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v) & (v > 0)]
+    ax.set_xscale("log")
+    fmt = ticker.FuncFormatter(lambda x, _: f"{x:.2g}")
+    ax.xaxis.set_major_formatter(fmt)
+    ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+    if v.size:
+        lo, hi = v.min() / 1.3, v.max() * 1.3
+        ax.set_xlim(lo, hi)
+        if np.floor(np.log10(hi)) == np.floor(np.log10(lo)):
+            ax.xaxis.set_minor_formatter(fmt)
+
+
+def probability_of_improvement(table: pd.DataFrame, methods: Sequence[str] | None = None, *,
+                               agent: str | None = None, envs: Sequence[str] | None = None,
+                               baseline: ag.Selector = None, reps: int = 2000, seed: int = 0,
+                               confidence: float = 0.95, diverged: str = "zero",
+                               title: str | None = None) -> matplotlib.figure.Figure:
+    """How sure is a gain (not in the paper): per method (a panel) and H > 0, rliable's
+    probability of improvement of H over H = 0 and of H over the previous H of the grid, on
+    the per-seed final normalized scores, averaged over envs, with its ``confidence``
+    stratified-bootstrap CI (:func:`dimreturn.analysis.beyond.improvement_table`); 0.5 (dashed)
+    is no difference. Axes: one per method; labelled containers: one per comparison present."""
+    methods, agent = _default_rows(table, methods, agent)
+    stats = beyond.improvement_table(table, methods, reps=reps, seed=seed, confidence=confidence,
+                                     baseline=baseline, diverged=diverged, envs=envs)
+    with plt.rc_context(_STYLE):
+        fig, axes = _method_panels(len(methods))
+        for ax, method in zip(axes, methods):
+            ax.axhline(0.5, color="#000000", lw=0.8, ls="--", zorder=1, label="_no difference")
+            sub = stats[stats["method"] == method]
+            hs = sorted(int(h) for h in sub["horizon"].unique())
+            if not hs:
+                _no_runs(ax)
+            for comparison, (_, colour, marker, offset) in _COMPARISON_STYLE.items():
+                d = sub[sub["comparison"] == comparison]
+                if d.empty:
+                    continue
+                y, lo, hi = (d[c].to_numpy(float) for c in ("estimate", "lo", "hi"))
+                ax.errorbar([hs.index(h) + offset for h in d["horizon"]], y, yerr=[y - lo, hi - y], fmt=marker, ms=4.5,
+                            color=colour, elinewidth=1.4, capsize=0, label=comparison, zorder=3, mec="white",
+                            mew=0.6)
+            ax.set_xticks(range(len(hs)), [str(h) for h in hs])
+            ax.set_xlim(-0.5, max(len(hs), 1) - 0.5)
+            ax.set_ylim(-0.03, 1.03)
+            ax.set_xlabel("rollout horizon H")
+            ax.set_title(method_label(method))
+            ax.grid(axis="x", visible=False)
+        axes[0].set_ylabel(f"probability of improvement\n({int(confidence * 100)}% CI)")
+        handles = [Line2D([], [], color=c, marker=m, ls="", label=text) for text, c, m, _ in _COMPARISON_STYLE.values()]
+        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), handlelength=1.2)
+    return _finish(fig, title)
+
+
+def performance_profiles(table: pd.DataFrame, methods: Sequence[str] | None = None, *, agent: str | None = None,
+                         horizons: Sequence[int] | None = None, envs: Sequence[str] | None = None,
+                         taus: Sequence[float] | None = None, baseline: ag.Selector = None, reps: int = 2000,
+                         seed: int = 0, confidence: float = 0.95, diverged: str = "zero",
+                         title: str | None = None) -> matplotlib.figure.Figure:
+    """Performance profiles (rliable; not in the paper): per method (a panel) and H (a line),
+    the fraction of (seed, env) per-seed final normalized scores above tau, with its
+    ``confidence`` stratified-bootstrap band (:func:`dimreturn.analysis.beyond.performance_profiles`);
+    the dotted line is tau = 1, the baseline's best IQM. A curve to the right of another is
+    better at every threshold. Axes: one per method; labelled lines: one per H."""
+    methods, agent = _default_rows(table, methods, agent)
+    prof = beyond.performance_profiles(table, methods, taus=taus, reps=reps, seed=seed, confidence=confidence,
+                                       baseline=baseline, diverged=diverged, envs=envs, horizons=horizons)
+    horizons = _horizons(prof, horizons)
+    pal = horizon_palette(horizons)
+    with plt.rc_context(_STYLE):
+        fig, axes = _method_panels(len(methods))
+        for ax, method in zip(axes, methods):
+            ax.axvline(1.0, color="#777777", lw=0.7, ls=":", zorder=0, label="_baseline max")
+            sub = prof[prof["method"] == method]
+            if sub.empty:
+                _no_runs(ax)
+            for h in horizons:
+                d = sub[sub["horizon"] == h]
+                if len(d):
+                    ax.fill_between(d["tau"], d["lo"], d["hi"], color=pal[h], alpha=0.15, lw=0,
+                                    zorder=3 if h == 0 else 1)
+                    ax.plot(d["tau"], d["fraction"], color=pal[h], lw=1.8 if h == 0 else 1.3, label=_h_label(h),
+                            zorder=4 if h == 0 else 2)
+            ax.set_ylim(-0.02, 1.02)
+            ax.set_xlabel("normalized score τ")
+            ax.set_title(method_label(method))
+        axes[0].set_ylabel(f"fraction of runs with score > τ\n({int(confidence * 100)}% CI)")
+        if horizons:
+            _legend(fig, horizons, agent)
+    return _finish(fig, title)
+
+
+def cost_of_return(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str] | None = None, *,
+                   agent: str | None = None, costs: Sequence[str] | None = None, envs: Sequence[str] | None = None,
+                   baseline: ag.Selector = None, reps: int = 2000, seed: int = 0, confidence: float = 0.95,
+                   diverged: str = "zero", across: str = "mean", title: str | None = None
+                   ) -> matplotlib.figure.Figure:
+    """At what cost (not in the paper): per cost axis (a panel; default
+    :func:`dimreturn.analysis.beyond.available_costs`: the measured run time per
+    seed-transition, and XLA's FLOPs of one update where ``timing`` has a ``flops_per_update``
+    column), each (method, H)'s final performance (as ``final_performance``, ``across`` envs,
+    with its ``confidence`` CI) against its cost (:func:`dimreturn.analysis.beyond.cost_table`)
+    on a log axis. One line per method through its horizons in order, each point marked with
+    its H; H = 0, the shared baseline, in black. The run-time panel names the machine(s) that
+    measured the times. Axes: one per cost; labelled containers: H = 0 and one per method."""
+    methods, agent = _default_rows(table, methods, agent)
+    stats = beyond.cost_table(table, timing, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
+                              diverged=diverged, across=across, envs=envs)
+    costs = list(costs) if costs is not None else beyond.available_costs(timing)
+    colours = dict(zip(methods, [c for c in OKABE_ITO if c != BASELINE_COLOR] * 2))
+    devices = sorted({d for ds in stats["device"] for d in str(ds).split(", ") if d})
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(1, len(costs), squeeze=False, sharey=True, figsize=(3.4 * len(costs) + 0.5, 2.9),
+                                 layout="constrained")
+        for ax, cost in zip(axes[0], costs):
+            ax.axhline(1.0, color="#777777", lw=0.7, ls=":", zorder=0, label="_baseline max")
+            d = stats[np.isfinite(stats[cost].to_numpy(float)) & (stats[cost].to_numpy(float) > 0)]
+            _log_axis(ax, d[cost])
+            if d.empty:
+                _no_runs(ax)
+            for method in methods:
+                m = d[d["method"] == method].sort_values("horizon")
+                e = m[m["horizon"] > 0]
+                if e.empty:
+                    continue
+                ax.plot(m[cost], m["estimate"], color=colours[method], lw=0.9, alpha=0.7, zorder=1,
+                        label="_connector")
+                x, y, lo, hi = (e[c].to_numpy(float) for c in (cost, "estimate", "lo", "hi"))
+                ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="o", ms=4, color=colours[method], elinewidth=1.2,
+                            capsize=0, label=method_label(method, False), zorder=3, mec="white", mew=0.5)
+                for r in e.itertuples():
+                    ax.annotate(str(r.horizon), (getattr(r, cost), r.estimate), textcoords="offset points",
+                                xytext=(3, 3), fontsize=6, color=colours[method])
+            base = d[d["horizon"] == 0].head(1)
+            if len(base):
+                x, y, lo, hi = (base[c].to_numpy(float) for c in (cost, "estimate", "lo", "hi"))
+                ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="*", ms=8, color=BASELINE_COLOR, elinewidth=1.2,
+                            capsize=0, label=_h_label(0, agent), zorder=4)
+            ax.set_xlabel(beyond.COSTS.get(cost, cost))
+            ax.set_title(f"measured on {'; '.join(devices) or 'unknown machine'}" if cost == "seconds_per_transition"
+                         else "XLA cost analysis" if cost == "flops_per_update" else cost, fontweight="normal")
+        axes[0, 0].set_ylabel(f"max IQM normalized return\n({across} over envs, {int(confidence * 100)}% CI)")
+        handles = [Line2D([], [], color=BASELINE_COLOR, marker="*", ms=8, ls="", label=_h_label(0, agent))] + [
+            Line2D([], [], color=colours[m], marker="o", label=method_label(m, False)) for m in methods]
+        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), handlelength=1.6)
     return _finish(fig, title)

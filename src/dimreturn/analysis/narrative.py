@@ -254,3 +254,44 @@ def computation_times(table: pd.DataFrame) -> str:
         if parts:
             lines.append(f"{group}, {method}: {', '.join(parts)}")
     return _bullets(lines) if lines else "No run with H > 0 to compare with."
+
+
+def saturating_horizon(stats: pd.DataFrame) -> str:
+    """Where the return stops (:func:`dimreturn.analysis.beyond.saturating_horizon`) in words: per
+    method, the saturating H in each env (and aggregated over envs), and where this run agrees
+    with the paper's claim and where it does not."""
+    from dimreturn.analysis import beyond
+
+    if stats.empty:
+        return "No expansion run (H > 0) to find a saturating horizon in."
+    confidence = stats.attrs.get("confidence", 0.95)
+    lines = []
+    for method, d in stats.groupby("method", sort=False):
+        parts = []
+        for r in d.itertuples():
+            place = "aggregated over envs" if r.env == beyond.ALL_ENVS else env_label(r.env)
+            text = f"{place}: H={r.saturating} ({num(r.saturating_estimate)}"
+            text += (f"; best H={r.best}: {num(r.best_estimate)}, CI {num(r.best_lo)} to {num(r.best_hi)})"
+                     if r.best != r.saturating else f", the best; CI {num(r.best_lo)} to {num(r.best_hi)})")
+            if r.degrades:
+                text += f", H={r.longest} below the best's CI ({num(r.longest_estimate)})"
+            parts.append(f"{text} — {r.verdict}")
+        lines.append(f"**{method_label(method, agent=False)}** (paper: {d['claim'].iloc[0]}; H = "
+                     f"{d['horizons'].iloc[0]}): " + "; ".join(parts) + ".")
+    per_env = stats[stats["env"] != beyond.ALL_ENVS]
+    count = per_env["verdict"].value_counts()
+    head = (f"The saturating horizon is the smallest H whose final performance lies inside the "
+            f"{int(confidence * 100)} % CI of the best H's (H = 0 counts: then no horizon is told apart from the "
+            f"baseline). Against the paper's claim, per env this run agrees in {count.get('agrees', 0)} of "
+            f"{len(per_env)} (env, method) pairs, disagrees in {count.get('disagrees', 0)}"
+            f" and cannot tell in {count.get('cannot tell', 0)}.")
+    disagree = [f"{method_label(r.method, agent=False)} on {env_label(r.env)} (H={r.saturating})"
+                for r in per_env.itertuples() if r.verdict == "disagrees"]
+    if disagree:
+        head += " It disagrees for " + ", ".join(disagree) + "."
+    short = stats[stats["verdict"] == "cannot tell"]
+    if len(short):
+        head += (f" 'Cannot tell': the return still rises at the grid's longest H "
+                 f"({', '.join(map(str, sorted(set(short['longest']))))}), not beyond H = {beyond.PAPER_PEAK}, so "
+                 f"this grid cannot show where it stops.")
+    return head + "\n\n" + _bullets(lines)

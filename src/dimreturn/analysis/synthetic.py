@@ -173,3 +173,32 @@ def computation_records(envs=("inverted_pendulum", "hopper", "walker2d", "halfch
                     rows.append(dict(env=env, method=m, horizon=h, run_s=b * (1 + per_h[expansion] * h),
                                      compile_s=10.0 + h, seeds=seeds, device=device))
     return pd.DataFrame(rows)
+
+
+#: Run time per seed-transition at H = 0 in :func:`timings`, and its growth per step of H.
+SECONDS_PER_TRANSITION = 1e-4
+_COST_PER_H = {"none": 0.0, "critic": 0.4, "actor": 2.0, "retrace": 0.02}
+
+
+def seconds_per_transition(expansion: str, horizon: int) -> float:
+    """The run time per seed-transition :func:`timings` gives a run (the known answer)."""
+    return SECONDS_PER_TRANSITION * (1.0 + _COST_PER_H[expansion] * horizon)
+
+
+def timings(curves: pd.DataFrame, *, device: str = "NVIDIA H100", flops: bool = False) -> pd.DataFrame:
+    """A timing table for the runs of a :func:`learning_curves` table, in the shape of
+    :func:`dimreturn.analysis.tidy.timing_records` (one row per run key): ``run_s`` is
+    :func:`seconds_per_transition` x seeds x total_steps (the env's last logged step). With
+    ``flops``, a ``flops_per_update`` column of 1e6 x the same growth in H."""
+    rows = []
+    for key, r in curves.groupby("key", sort=False):
+        first = r.iloc[0]
+        seeds, total = int(r["seed"].nunique()), int(curves.loc[curves["env"] == first["env"], "step"].max())
+        spt = seconds_per_transition(first["expansion"], int(first["horizon"]))
+        row = dict(env=first["env"], method=first["method"], horizon=int(first["horizon"]),
+                   particles=int(first["particles"]), gamma=float(first["gamma"]), seeds=seeds, total_steps=total,
+                   compile_s=10.0, run_s=spt * seeds * total, device=device, host="synthetic", key=key)
+        if flops:
+            row["flops_per_update"] = 1e6 * spt / SECONDS_PER_TRANSITION
+        rows.append(row)
+    return pd.DataFrame(rows)

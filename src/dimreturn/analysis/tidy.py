@@ -71,16 +71,17 @@ def device_label(provenance: Mapping[str, Any]) -> str:
 
 def timing_records(store, configs: Iterable[Config]) -> pd.DataFrame:
     """One row per config stored in ``store`` (a :class:`~dimreturn.store.Store`): env, method,
-    horizon, particles, gamma, seeds, compile_s, run_s, device (:func:`device_label`), host,
-    key. Configs without a valid record are left out."""
+    horizon, particles, gamma, seeds, total_steps (collected transitions per seed), compile_s,
+    run_s, device (:func:`device_label`), host, key. Configs without a valid record are left
+    out."""
     rows = []
     for config in configs:
         if not store.has(config):
             continue
         prov = store.provenance(config)
         rows.append(dict(env=config.env, method=config.method, horizon=config.horizon, particles=config.particles,
-                         gamma=config.gamma, seeds=config.seeds, compile_s=float(prov["compile_s"]),
-                         run_s=float(prov["run_s"]), device=device_label(prov), host=prov.get("host"),
-                         key=config.key))
-    return pd.DataFrame(rows, columns=["env", "method", "horizon", "particles", "gamma", "seeds", "compile_s",
-                                       "run_s", "device", "host", "key"])
+                         gamma=config.gamma, seeds=config.seeds, total_steps=config.total_steps,
+                         compile_s=float(prov["compile_s"]), run_s=float(prov["run_s"]), device=device_label(prov),
+                         host=prov.get("host"), key=config.key))
+    return pd.DataFrame(rows, columns=["env", "method", "horizon", "particles", "gamma", "seeds", "total_steps",
+                                       "compile_s", "run_s", "device", "host", "key"])
