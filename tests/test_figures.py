@@ -64,7 +64,7 @@ def test_learning_curves_grid_with_missing_methods_envs_horizons(smoke):
     ce, rt = fig.axes[:3], fig.axes[3:]
     assert all(curves(ax) == ["H=0", "H=3"] for ax in ce)
     assert curves(rt[1]) == ["H=0", "H=3"] and curves(rt[2]) == ["H=0"]  # hopper: baseline only
-    assert any(t.get_text() == "no runs" for t in rt[2].texts)
+    assert any(t.get_text() == "no expansion runs here" for t in rt[2].texts)
 
 
 def test_curves_end_where_most_seeds_died():

@@ -182,12 +182,14 @@ BUDGETS: dict[str, BudgetSpec] = {
         min_replay=32, batch_size=16, max_replay=512, episode_length=60, num_evals=2,
         ensemble_pretrain_steps=4, dqn_eps_steps=64, dqn_target_period=16, xla_optimization=False,
     ),
-    # A CPU machine: the small envs at paper scale, the large ones shortened; fewer seeds.
+    # A 2-core CPU machine: the cells of each figure that carry the paper's findings (grids.py), at
+    # 3 seeds; InvertedPendulum at paper scale, the other envs shortened.
     "quick": BudgetSpec(
         "quick", seeds=3, eval_envs=16,
-        steps_cap={"cartpole_swingup": 50_000, "hopper": 100_000, "walker2d": 100_000,
-                   "halfcheetah": 100_000, "breakout": 500_000, "freeway": 500_000,
-                   "asterix": 500_000, "space_invaders": 500_000},
+        # Cartpole and the MinAtar games shortened to what the cost model affords (see the Budgets page).
+        steps_cap={"cartpole_swingup": 30_000, "hopper": 100_000, "walker2d": 100_000,
+                   "halfcheetah": 100_000, "breakout": 200_000, "freeway": 200_000,
+                   "asterix": 200_000, "space_invaders": 200_000},
         num_envs_cap=16, min_replay=None, num_evals=50, ensemble_pretrain_steps=500,
         dqn_eps_steps=50_000,
     ),

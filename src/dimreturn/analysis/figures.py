@@ -110,8 +110,8 @@ def _finish(fig, title):
     return fig
 
 
-def _no_runs(ax) -> None:
-    ax.text(0.5, 0.5, "no runs", transform=ax.transAxes, ha="center", va="center", color="#999999")
+def _no_runs(ax, text: str = "no runs", y: float = 0.5) -> None:
+    ax.text(0.5, y, text, transform=ax.transAxes, ha="center", va="center", color="#999999")
 
 
 def unavailable(message: str, title: str) -> matplotlib.figure.Figure:
@@ -216,8 +216,8 @@ def learning_curves_grid(table: pd.DataFrame, rows: Sequence[str] | None = None,
             for c, env in enumerate(envs):
                 ax = axes[r, c + int(aggregated)]
                 sub = per_env[(per_env["method"] == method) & (per_env["env"] == env)]
-                if sub.empty or not (sub["horizon"] > 0).any():
-                    _no_runs(ax)
+                if sub.empty or not (sub["horizon"] > 0).any():  # the baseline may still be drawn
+                    _no_runs(ax, "no expansion runs here", y=0.92)
                 for h in horizons:
                     d = sub[sub["horizon"] == h]
                     if len(d):
