@@ -240,6 +240,8 @@ def test_an_interrupted_sweep_leaves_no_worker_running(tmp_path, signum):
 INTERRUPTED_SCRIPT = """
 import os, signal, sys, threading, time
 from pathlib import Path
+# Ctrl-C as Python sets it by default, whatever disposition the test runner passed down.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.path.insert(0, {tests!r})
 from sweep_fakes import FakeRun, hours_estimate
 from dimreturn.sweep import sweep
@@ -267,7 +269,8 @@ def test_an_interrupted_sweep_call_stops_its_workers_before_it_raises(tmp_path):
     sweeper = subprocess.Popen([sys.executable, "-c", script], start_new_session=True, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     try:
-        output, _ = sweeper.communicate(timeout=120)
+        # Generous: on a loaded 2-core machine two spawned workers can take long to start.
+        output, _ = sweeper.communicate(timeout=300)
         assert "workers 2 running 0" in output, output
     finally:
         with contextlib.suppress(ProcessLookupError):
