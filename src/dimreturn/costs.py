@@ -382,14 +382,12 @@ def stored_runs(results: str | os.PathLike, budget: str) -> list[tuple[Config, f
 
 
 def plan_hours(configs: Sequence[Config], table: CostTable, jobs: int) -> tuple[float, float, list[Config]]:
-    """(job-hours, wall hours on ``jobs`` slots longest first, configs without an estimate)."""
-    known = [(table.estimate(c), c) for c in configs]
-    unknown = [c for e, c in known if e is None]
-    totals = sorted((e.total_s for e, _ in known if e is not None), reverse=True)
-    slots = [0.0] * jobs
-    for t in totals:
-        slots[slots.index(min(slots))] += t
-    return sum(totals) / 3600, max(slots, default=0.0) / 3600, unknown
+    """(job-hours, wall hours on ``jobs`` slots longest first, configs without an estimate): the
+    sweep's own schedule (:func:`dimreturn.plan.plan_deadline`) with this table's estimates."""
+    from dimreturn.plan import plan_deadline
+
+    plan = plan_deadline(list(configs), table.estimate, jobs)
+    return plan.job_s / 3600, plan.wall_s / 3600, list(plan.unknown)
 
 
 def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> str:
