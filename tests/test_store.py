@@ -4,7 +4,9 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +16,7 @@ import pytest
 from dimreturn import provenance
 from dimreturn.config import SCHEMA_VERSION, Config, ContinuousHyper
 from dimreturn.grids import GRIDS
-from dimreturn.store import CorruptRecordWarning, ID_COLUMNS, Store
+from dimreturn.store import CorruptRecordWarning, ID_COLUMNS, Store, StoreNotWritable
 
 from sweep_fakes import fake_result
 
@@ -251,3 +253,51 @@ def test_load_grid_of_an_empty_store(tmp_path):
     assert not (tmp_path / "none").exists()  # reading creates nothing
     assert curves.empty and list(curves.columns) == [*ID_COLUMNS, "seed", "step"]
     assert len(missing) == len(GRIDS["dqn_main"].configs("smoke"))
+
+
+# ----- where records can go ----------------------------------------------------------------------
+def read_only_folder(tmp_path) -> Path:
+    """An existing folder this process cannot write: chmod for a user, a read-only mount for root."""
+    if os.geteuid() != 0:
+        folder = tmp_path / "read-only"
+        folder.mkdir()
+        folder.chmod(0o555)
+        return folder
+    for folder in (Path("/sys"), Path("/proc")):
+        try:
+            os.rmdir(tempfile.mkdtemp(dir=folder))
+        except OSError:
+            return folder
+    pytest.skip("running as root with no read-only mount to write into")
+
+
+def test_check_writable_names_a_file_a_read_only_folder_and_a_path_under_a_file(tmp_path):
+    file = tmp_path / "results.txt"
+    file.write_text("mine")
+    for where, says in [(file, "is a file"), (read_only_folder(tmp_path), "is not a writable directory"),
+                        (file / "below", "is not a writable directory")]:
+        with pytest.raises(StoreNotWritable, match=says) as raised:
+            Store(where).check_writable()
+        assert str(where) in str(raised.value)
+    assert file.read_text() == "mine"
+
+
+def test_check_writable_creates_the_store_and_removes_only_old_staging_leftovers(tmp_path):
+    store = Store(tmp_path / "new" / "results")
+    store.check_writable()
+    assert (store.root / ".tmp").is_dir() and not list(store.root.glob(".writable-*"))
+    old, fresh = store.root / ".tmp" / "0123456789abcdef-killed", store.root / ".tmp" / "0123456789abcdef-writing"
+    for leftover in (old, fresh):
+        leftover.mkdir()
+        (leftover / "metrics.parquet").write_bytes(b"half")
+    hours_ago = time.time() - 2 * 3600
+    os.utime(old, (hours_ago, hours_ago))
+    store.check_writable()
+    assert not old.exists() and fresh.is_dir()
+
+
+def test_record_failure_in_an_unwritable_store_reports_instead_of_raising(tmp_path):
+    file = tmp_path / "results.txt"
+    file.write_text("mine")
+    assert Store(file).record_failure(Config(env="inverted_pendulum", budget="smoke"), "boom") is None
+    assert file.read_text() == "mine"

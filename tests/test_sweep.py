@@ -460,3 +460,33 @@ def test_python_dash_m_entry_point(tmp_path):
     listed = out.stdout.splitlines()
     assert sum(line.startswith("missing  ") for line in listed) == len(GRIDS["discount"].configs("smoke"))
     assert "gamma=0.9" in out.stdout and "gammas 0.99 left out" in out.stdout
+
+
+def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypatch, capsys):
+    from dimreturn import book
+    from dimreturn.cli import main as dimreturn_main
+
+    def no_training(config, progress=False):
+        raise AssertionError("trained although the store cannot be written")
+
+    monkeypatch.setattr(sweep_module, "train_run", no_training)
+    file = tmp_path / "results.txt"
+    file.write_text("mine")
+    assert dimreturn_main(["run", "--env", "inverted_pendulum", "--budget", "smoke", "--out", str(file)]) == 2
+    assert capsys.readouterr().err.strip() == f"dimreturn run: error: argument --out: {file} is a file, not a directory"
+    assert dimreturn_main(["run", "--env", "inverted_pendulum", "--budget", "smoke", "--out", str(file / "x")]) == 2
+    assert "argument --out" in capsys.readouterr().err
+    assert cli("sac_main", "--budget", "smoke", "--results", str(file)) == 2
+    assert capsys.readouterr().err.startswith("dimreturn sweep: error: argument --results: ")
+    with pytest.raises(SystemExit) as exited:
+        book.main(["--budget", "smoke", "--train-only", "--results", str(file)])
+    assert exited.value.code == 2 and "argument --results" in capsys.readouterr().err
+    assert file.read_text() == "mine"
+
+
+def test_cli_rejects_a_negative_horizon_before_any_training(capsys):
+    from dimreturn.cli import main as dimreturn_main
+
+    with pytest.raises(SystemExit) as exited:
+        dimreturn_main(["run", "--env", "inverted_pendulum", "--horizon", "-1"])
+    assert exited.value.code == 2 and "--horizon must be at least 0, got -1" in capsys.readouterr().err

@@ -780,6 +780,7 @@ def build(source: Path, *, quiet: bool = True) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from dimreturn.store import Store, StoreNotWritable
     from dimreturn.sweep import add_plan_options, plan_arguments
 
     parser = argparse.ArgumentParser(prog="python -m dimreturn.book", description=__doc__.splitlines()[0])
@@ -808,6 +809,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(error))
 
     budget, results = args.budget, resolve(args.results)
+    if not args.dry_run:
+        try:
+            Store(results).check_writable()  # before any notebook trains
+        except StoreNotWritable as error:
+            parser.error(f"argument --results: {error}")
     source = stage_dir(budget)
     executed = source / "notebooks"
     todo = [c for c in CHAPTERS if not args.only or c.name in args.only]

@@ -19,6 +19,8 @@ def _nonneg_int(name: str):
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"--{name} must be an integer, got {text!r}") from None
+        if value < 0:
+            raise argparse.ArgumentTypeError(f"--{name} must be at least 0, got {value}")
         return value
 
     return parse
@@ -52,9 +54,16 @@ def run_main(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"dimreturn run: error: {e}", file=sys.stderr)
         return 2
+    from pathlib import Path
+
+    from dimreturn.store import Store, StoreNotWritable
     from dimreturn.sweep import run_and_store
 
-    from pathlib import Path
+    try:
+        Store(args.out).check_writable()  # before any training
+    except StoreNotWritable as e:
+        print(f"dimreturn run: error: argument --out: {e}", file=sys.stderr)
+        return 2
 
     outcome = run_and_store(config, args.out, progress=not args.no_progress)
     where = Path(args.out) / config.key

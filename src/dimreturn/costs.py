@@ -296,7 +296,8 @@ def budget_configs(budget: str) -> list[Config]:
 
 def probe_set(configs: Sequence[Config]) -> list[Config]:
     """The configs to time so that every one of ``configs`` is estimated: every H = 0 kind and each
-    family's largest horizon (the line through the plain agent and it). Ordered cheap first."""
+    family's largest horizon (the line through the plain agent and it). Ordered cheap first; the
+    Q3 probe last (the slowest to probe)."""
     chosen: dict[tuple, Config] = {}
     largest: dict[tuple, Config] = {}
     for c in configs:
@@ -306,7 +307,8 @@ def probe_set(configs: Sequence[Config]) -> list[Config]:
             largest[family(c)] = c
     for c in largest.values():
         chosen.setdefault(kind(c), c)
-    return sorted(chosen.values(), key=lambda c: (c.discrete, c.horizon * c.particles, c.env, c.method))
+    return sorted(chosen.values(), key=lambda c: (c.target_analysis is not None, c.discrete, c.horizon * c.particles,
+                                                     c.env, c.method))
 
 
 def _name(c: Config) -> str:

@@ -46,6 +46,12 @@ REQUIRED_FILES = (CONFIG_FILE, METRICS_FILE, PROVENANCE_FILE)
 #: The config fields that identify a curve in :meth:`Store.load_grid`'s table.
 ID_COLUMNS = ("key", "method", "env", "agent", "expansion", "model", "horizon", "particles", "gamma", "budget")
 _KEY = re.compile(r"^[0-9a-f]{16}$")
+#: Staging entries older than this are leftovers of killed writes (a record is written in seconds).
+STALE_STAGING_S = 3600.0
+
+
+class StoreNotWritable(ValueError):
+    """The results store's location cannot hold records (a file, a read-only folder)."""
 
 
 class CorruptRecordWarning(UserWarning):
@@ -185,6 +191,27 @@ class Store:
         return Loaded(curves[[*ID_COLUMNS, "seed", "step", *metrics]], missing)
 
     # ----- writing -------------------------------------------------------------------------
+    def check_writable(self) -> None:
+        """Raise :class:`StoreNotWritable` unless records can be written under the root (created
+        if missing), so that a bad location fails before any training; then remove the staging
+        leftovers of writes killed long ago (fresh ones may be another writer's, kept)."""
+        root = self.root
+        if root.exists() and not root.is_dir():
+            raise StoreNotWritable(f"{root} is a file, not a directory")
+        try:
+            (root / ".tmp").mkdir(parents=True, exist_ok=True)
+            for folder in (root, root / ".tmp"):  # a record is staged in one and renamed into the other
+                os.rmdir(tempfile.mkdtemp(prefix=".writable-", dir=folder))
+        except OSError as error:
+            raise StoreNotWritable(f"{root} is not a writable directory ({error.strerror or error})") from None
+        now = time.time()
+        for entry in (root / ".tmp").iterdir():
+            try:
+                if now - entry.lstat().st_mtime > STALE_STAGING_S:
+                    shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+            except OSError:
+                pass  # removed meanwhile, or not ours to remove: a leftover costs only space
+
     def save(self, result: RunResult, provenance: Mapping[str, Any] | None = None) -> Path:
         """Store a run atomically and return its directory.
 
@@ -231,17 +258,22 @@ class Store:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
 
-    def record_failure(self, config: Config, error: BaseException | str) -> Path:
-        """Keep a failed run's config and traceback in ``failures/``; return the log's path."""
+    def record_failure(self, config: Config, error: BaseException | str) -> Path | None:
+        """Keep a failed run's config and traceback in ``failures/``; return the log's path, or
+        None where the store cannot be written (the failure is then only reported, never raised:
+        it must not hide the run's own error)."""
         text = error if isinstance(error, str) else "".join(
             traceback.format_exception(type(error), error, error.__traceback__))
         folder = self.root / "failures"
-        folder.mkdir(parents=True, exist_ok=True)
         log = folder / f"{config.key}-{_stamp()}.log"
         body = f"run {config.key} ({config.method}, {config.env}, H={config.horizon})\n{config.to_json()}\n\n{text}"
         tmp = folder / f".{log.name}.tmp"
-        _write(tmp, lambda f: f.write(body.encode()))
-        os.rename(tmp, log)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            _write(tmp, lambda f: f.write(body.encode()))
+            os.rename(tmp, log)
+        except OSError:
+            return None
         return log
 
     # ----- internals -----------------------------------------------------------------------

@@ -55,7 +55,7 @@ from dimreturn.config import BUDGET_NAMES, Config
 from dimreturn.grids import GRIDS, Grid, get_grid
 from dimreturn.plan import Estimator, Plan, Queue, default_estimate, hours, parse_hours, parse_jobs, plan_deadline
 from dimreturn.records import RunResult
-from dimreturn.store import Quarantined, Store
+from dimreturn.store import Quarantined, Store, StoreNotWritable
 
 EXECUTORS = ("local", "submitit-local", "slurm")
 #: ``run_fn(config, progress=bool) -> RunResult``: what a sweep calls to train one config.
@@ -111,7 +111,8 @@ def _failed(store: Store, config: Config, error: BaseException | str, context: s
     text = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
     log = store.record_failure(config, error if not context else f"{context}\n{text}")
     line = context + (": " if context else "") + _headline(text)
-    return Outcome(config.key, describe(config), "failed", error=line[:500], log=str(log))
+    where = str(log) if log else f"none: the store {store.root} cannot be written"
+    return Outcome(config.key, describe(config), "failed", error=line[:500], log=where)
 
 
 def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = None,
@@ -482,6 +483,7 @@ def run_configs(name: str, budget: str, configs: Sequence[Config], *, dropped: S
     cluster = cluster or ClusterOptions()
     started = time.monotonic()
     store = Store(results)
+    store.check_writable()  # a bad location fails here, before any training
     skipped = [c for c in configs if store.has(c)]
     todo = [c for c in configs if c.key not in {s.key for s in skipped}]
     slots = cluster.array_parallelism if executor == "slurm" else jobs
@@ -626,6 +628,9 @@ def sweep_main(args: argparse.Namespace) -> int:
         summary = sweep(args.grid, args.budget, executor=args.executor, results=args.results, jobs=args.jobs,
                         compilation_cache=False if args.no_jax_cache else args.jax_cache,
                         cluster=cluster, wait=not args.no_wait, **planning, **overrides)
+    except StoreNotWritable as error:
+        print(f"dimreturn sweep: error: argument --results: {error}", file=sys.stderr)
+        return 2
     except ValueError as error:
         print(f"dimreturn sweep: {error}", file=sys.stderr)
         return 2
