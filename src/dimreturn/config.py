@@ -387,11 +387,10 @@ class Config:
     def compiler_options(self) -> dict[str, Any]:
         """XLA options for compiling this config's run: none, or at a budget without
         ``xla_optimization`` (smoke) the backend's optimisation passes off — except for actor
-        expansion through the oracle, whose back-propagation through the simulator runs 4-5x
-        slower unoptimised, more than the compile saves; it gets the first optimisation level,
-        as fast to run as the default and faster to compile (smoke SAC-AE-oracle H=3 on
-        InvertedPendulum, one particle: compile 51 s + run 30 s unoptimised, 60 + 6.3 s at level 1,
-        70 + 6.5 s at the default; SAC-CE-ensemble: 45 + 11 s unoptimised, 67 + 5 s optimised)."""
+        expansion through the oracle, whose back-propagation through the simulator runs several
+        times slower unoptimised, more than the compile saves; it gets the first optimisation
+        level, about as fast to run as the default and faster to compile
+        (``benchmarks/compile_cache.py`` times a run's compile)."""
         from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED
 
         if BUDGETS[self.budget].xla_optimization:

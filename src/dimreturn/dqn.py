@@ -53,11 +53,11 @@ class PatchConv(nn.Module):
     """``nn.Conv(features, (k, k), strides=1, padding='VALID')`` (same parameters, same result)
     computed as one matmul over the input's ``k x k`` patches (im2col).
 
-    Why: on a CPU, XLA's convolution weight-gradient for these tiny images is about 3x slower
-    than the matmul form (MinAtar network, batch 32: 1.2 s vs 0.33-0.45 s per 500 gradient
-    steps), and that gradient is most of the cost of a DQN update. The patches come from
-    ``lax.conv_general_dilated_patches``: built from slices instead, XLA fuses them into the
-    replay gather and then copies the whole replay buffer every frame (50x slower).
+    Why: on a CPU, XLA's convolution weight-gradient for these tiny images is several times
+    slower than the matmul form, and that gradient is most of the cost of a DQN update
+    (``benchmarks/dqn.py speed``). The patches come from ``lax.conv_general_dilated_patches``:
+    built from slices instead, XLA fuses them into the replay gather and then copies the whole
+    replay buffer every frame.
     """
 
     features: int
@@ -149,7 +149,8 @@ def unfused(tree: Any) -> Any:
     Why: the loop writes this frame's replay row right before the minibatch is gathered; when the
     gathered rows feed elementwise code (restoring simulator snapshots), XLA on a CPU fuses the
     row write into the gather and then copies every such replay field whole, every frame (the
-    snapshots of 100k transitions: 2.5x slower CE). A dot is never fused with its operands there.
+    simulator snapshots of the whole replay, for critic expansion). A dot is never fused with its
+    operands there.
     Integer and boolean leaves are small and stay as they are.
     """
     def one(x):

@@ -191,14 +191,13 @@ class Train:
         parameters too: the new parameters are the old ones plus an optimiser step, which is
         finite when the gradient is — and the gradient's std overflows to inf (|g| > ~1e19)
         long before an Adam step could overflow a parameter; the temperature's gradient is its
-        loss. Checking every leaf of the new state instead cost ~9% of a one-seed CPU SAC
-        transition (side by side, 7 interleaved rounds).
+        loss. Checking every leaf of the new state instead is measurably slower on a CPU
+        (``benchmarks/interleaved.py`` times such variants side by side).
 
         The update is applied whatever it holds: a diverged seed is put back once per interval
         (:meth:`interval`), not frozen here. Choosing between the new and the old agent state at
-        every update (``tree_where``) kept both alive in the loop, so XLA copied the carried
-        weights each update: ~8% of a one-seed CPU SAC transition (one process, the two
-        programs alternating, 9 rounds, twice: 0.92 and 0.93 of the time with it).
+        every update (``tree_where``) keeps both alive in the loop, so XLA copies the carried
+        weights at each update.
         """
         new, metrics = self._agent_update(rs.agent, rs.norm, rs.replay, key, rs.step)
         loss_ok = all_finite([v for k, v in metrics.items() if k.endswith("_loss")])
@@ -310,8 +309,7 @@ class Train:
     def _over_seeds(self, f):
         """``f`` of one seed, over the leading seed axis of its argument and results: ``vmap``;
         for a single seed, ``f`` itself with the axis taken off and put back, since a ``vmap`` of
-        size one batches every operand's layout for nothing (``benchmarks/sac_loop.py`` times both:
-        5.11 against 5.46 ms per SAC transition on one CPU run, within the noise on another)."""
+        size one batches every operand's layout for nothing (``benchmarks/sac_loop.py`` times both)."""
         if self.config.seeds > 1:
             return jax.vmap(f, axis_name=SEED_AXIS)
 

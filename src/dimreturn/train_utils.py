@@ -18,8 +18,7 @@ def grad_stats(grads: Any) -> dict[str, jax.Array]:
     the statistics of the paper's gradient figures (``fig:expansion_selected_grads``).
 
     Summed leaf by leaf (two passes, as ``jnp.std``) rather than over one concatenated vector:
-    the same numbers without a copy of the whole gradient per update (a one-seed CPU SAC update
-    took 0.99 of its time with the copy: one process, the two alternating, median of 11 rounds)."""
+    the same numbers without a copy of the whole gradient per update."""
     leaves = jax.tree_util.tree_leaves(grads)
     n = sum(x.size for x in leaves)
     mean = sum(jnp.sum(x) for x in leaves) / n

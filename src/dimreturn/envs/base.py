@@ -193,8 +193,8 @@ class SimulatorEnv(Env):
         # The simulator's functions, jitted once per env: JAX caches a jitted function's trace by
         # its argument types, so a training program traces the physics once however many places
         # use it (the layout below, collection, resets, model rollouts, evaluation). Tracing is
-        # most of a smoke run's compile time. XLA inlines the calls; paper-settings speed is unchanged
-        # (benchmarks/interleaved.py 6155fa4 0001548: median 0.97 over 15 rounds).
+        # most of a smoke run's compile time. XLA inlines the calls, so the compiled run is as fast
+        # (benchmarks/interleaved.py compares two revisions' runs side by side).
         for name in ("_reset_sim", "_sub_step", "_observe"):
             setattr(self, name, jax.jit(getattr(self, name)))
         key = jax.random.PRNGKey(0)
