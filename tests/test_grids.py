@@ -217,3 +217,16 @@ def test_a_custom_grid_resolves_like_the_named_ones():
     resolved = grid.resolve("smoke")
     assert [(c.horizon, c.particles) for c in resolved.configs] == [(0, 1), (5, 4)]
     assert resolved.configs[1] == Config("inverted_pendulum", expansion="critic", horizon=5, particles=4, budget="smoke")
+
+
+def test_record_keys_are_the_committed_ones():
+    """Every grid's keys at every budget (tests/record_keys.json): a change that is meant to keep
+    behaviour must keep every key; a key that changes invalidates its stored record."""
+    from record_keys import committed, current
+
+    now, then = current(), committed()
+    assert sorted(now) == sorted(then)
+    for grid in now:
+        for budget in now[grid]:
+            added, gone = set(now[grid][budget]) - set(then[grid][budget]), set(then[grid][budget]) - set(now[grid][budget])
+            assert not added and not gone, f"{grid} at {budget}: {len(added)} keys new, {len(gone)} gone"
