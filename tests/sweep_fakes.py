@@ -135,3 +135,19 @@ def synthetic_run(config: Config, progress: bool = True) -> RunResult:
     metrics = metrics.astype({"seed": "int64", "step": "int64"})
     return RunResult(config, metrics, [SeedFate(s) for s in range(config.seeds)], compile_s=60.0,
                      run_s=600.0 * (1 + config.horizon))
+
+
+def probe_worker_that_dies_on_the_baseline(config_dict: dict, send) -> None:
+    """A cost-probe worker (dimreturn.costs.measure_missing): the H = 0 run's process is killed
+    before it answers; every other config answers with a made-up probe at once."""
+    import dataclasses
+    import signal
+
+    from dimreturn.costs import Probe
+
+    config = Config.from_dict(config_dict)
+    if config.horizon == 0:
+        os.kill(os.getpid(), signal.SIGKILL)
+    probe = Probe(config.key, config_dict, 10, 1.0, 0.1, [0.2, 0.2], 0.01, 0.01, 1.0, 0.1, [0.2, 0.2], 0.01, 0.01)
+    send.send(("ok", dataclasses.asdict(probe)))
+    send.close()

@@ -118,3 +118,14 @@ def test_measure_times_the_pieces_of_the_real_program():
     assert p.step_s == pytest.approx(max(p.segment_s[1] - p.eval_s, 0) / p.segment_steps)
     assert p.step_cpu_s == pytest.approx(max(p.segment_cpu_s[1] - p.eval_cpu_s, 0) / p.segment_steps)
     assert CostTable([p]).estimate(c).source == "measured"
+
+
+def test_a_probe_whose_process_dies_is_reported_and_the_others_are_stored(tmp_path, capsys):
+    from sweep_fakes import probe_worker_that_dies_on_the_baseline
+
+    todo = probe_set(costs.budget_configs("smoke"))[:4]  # cheap first: the H = 0 runs among them
+    table = costs.measure_missing("smoke", tmp_path / "costs.json", jobs=2, limit=4,
+                                  worker=probe_worker_that_dies_on_the_baseline)
+    assert any(c.horizon == 0 for c in todo) and any(c.horizon > 0 for c in todo)
+    assert {p.key for p in table.probes.values()} == {c.key for c in todo if c.horizon > 0}
+    assert "its process ended without an answer" in capsys.readouterr().out

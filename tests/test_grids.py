@@ -11,19 +11,20 @@ def keys(configs):
 
 
 # Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0);
-# quick keeps cells: SAC on IP 5 methods at H 1, 3, 5 and H 10 for two of them, on Cartpole 2 at 1, 3, 5.
+# quick keeps cells: SAC on IP CE-oracle and Retrace at H 1, 3, 5, 10, the ensembles at 1, 5, AE-oracle
+# at 1; on Cartpole CE-oracle and Retrace at 1, 5.
 EXPECTED = {
-    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 5 * 3 + 2) + (1 + 2 * 3),
+    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2),
     ("sac_main", "smoke"): 1 * (1 + 5 * 1),
-    ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 3, ("ddpg_main", "smoke"): 6,
-    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 1 * (1 + 2 * 3),
+    ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 2, ("ddpg_main", "smoke"): 6,
+    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 1 * (1 + 2 * 2),
     ("dqn_main", "smoke"): 2 * (1 + 2 * 1),
-    ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 1 + 1 * 2,
+    ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 1 + 1 * 1,
     ("sac_particles", "smoke"): 1 + 4 * 1,
-    ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 2),
+    ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 1),
     ("discount", "smoke"): 2 * (1 + 2 * 1),
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
-    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 25 + 7, ("gradients", "smoke"): 2 * 6,
+    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 19 + 5, ("gradients", "smoke"): 2 * 6,
 }
 
 
@@ -73,7 +74,7 @@ def test_particles_per_method():
     assert not any("particles per target" in line for line in GRIDS["sac_particles"].dropped("paper"))
     quick = GRIDS["sac_particles"].resolve("quick")
     assert [(c.method, c.horizon, c.particles) for c in quick.configs] == [
-        ("sac", 0, 1), ("sac-ce-oracle", 3, 5), ("sac-ce-oracle", 5, 5)]
+        ("sac", 0, 1), ("sac-ce-oracle", 1, 5)]
     assert "sac_particles at quick: particles per target 5 for ce-oracle (the paper has 30 for ce-oracle)" in quick.dropped
 
 
@@ -116,12 +117,26 @@ def test_quick_cells_are_the_ones_the_findings_need():
     assert {m for m, _ in ip} == {"sac", "sac-ce-oracle", "sac-ce-ensemble", "sac-ae-oracle", "sac-ae-ensemble",
                                   "sac-retrace"}
     assert {h for m, h in ip if m in ("sac-ce-oracle", "sac-retrace")} == {1, 3, 5, 10}  # the plateau
-    assert {h for m, h in ip if m == "sac-ae-oracle"} == {1, 3, 5}
+    assert {h for m, h in ip if m in ("sac-ce-ensemble", "sac-ae-ensemble")} == {1, 5}  # oracle against model
+    assert {h for m, h in ip if m == "sac-ae-oracle"} == {1}  # its backward pass through the simulator
     cartpole = {(m, h) for e, a, m, h in cells if e == "cartpole_swingup"}
-    assert cartpole == {("sac", 0)} | {(m, h) for m in ("sac-ce-oracle", "sac-retrace") for h in (1, 3, 5)}
+    assert cartpole == {("sac", 0)} | {(m, h) for m in ("sac-ce-oracle", "sac-retrace") for h in (1, 5)}
     assert {c.seeds for g in GRIDS.values() for c in g.configs("quick")} == {3}
     discount = GRIDS["discount"].configs("quick")
-    assert {(c.gamma, c.horizon) for c in discount} == {(g, h) for g in (0.9, 0.95, 0.99) for h in (0, 3, 5)}
+    assert {(c.gamma, c.horizon) for c in discount} == {(g, h) for g in (0.9, 0.95, 0.99) for h in (0, 5)}
+
+
+def test_the_quick_cut_is_listed_and_every_cut_run_is_a_cell_the_findings_asked_for():
+    from dimreturn.grids import cut_cells
+
+    cut = cut_cells("quick")
+    assert set(cut) <= set(GRIDS) and cut_cells("paper") == {} and cut_cells("smoke") == {}
+    kept = {c.key for g in GRIDS.values() for c in g.configs("quick")}
+    assert all(c.key not in kept and c.budget == "quick" and c.seeds == 3 for cs in cut.values() for c in cs)
+    cells = {(name, c.env, c.method, c.horizon) for name, cs in cut.items() for c in cs}
+    assert ("sac_main", "inverted_pendulum", "sac-ae-oracle", 5) in cells
+    assert ("sac_main", "cartpole_swingup", "sac-ce-oracle", 3) in cells
+    assert not any(h in (0, 10) for _, _, _, h in cells)  # baselines and the plateau are kept
 
 
 
@@ -163,7 +178,7 @@ def test_dropped_says_what_a_budget_leaves_out():
     quick = "\n".join(grid.dropped("quick"))
     for word in ("hopper", "walker2d", "halfcheetah", "horizons 20, 30", "3 seeds", "the paper has 9",
                  "on cartpole_swingup only ce-oracle, retrace (ce-ensemble, ae-oracle, ae-ensemble left out)",
-                 "on inverted_pendulum, ae-oracle runs H 0, 1, 3, 5 (10 left out)"):
+                 "on inverted_pendulum, ae-oracle runs H 0, 1 (3, 5, 10 left out)"):
         assert word in quick
     assert "inverted_pendulum, cartpole_swingup, hopper" in quick  # the full axis, for the reader
     assert "envs" not in "\n".join(grid.dropped("quick", envs=list(CONTINUOUS_ENVS)))

@@ -470,6 +470,33 @@ def grid_table(budget: str, results: str | os.PathLike | None = None):
     return pd.DataFrame(rows).set_index("grid")
 
 
+def cut_table(budget: str):
+    """What the paper's findings ask of ``budget`` that it leaves out to fit its hours
+    (:func:`dimreturn.grids.cut_cells`), per grid: the cells and their estimated job-hours on the
+    machine of the cost table. Empty at budgets without a cut."""
+    import pandas as pd
+
+    from dimreturn import costs
+    from dimreturn.grids import cut_cells
+    from dimreturn.sweep import describe
+
+    rows = []
+    for name, configs in cut_cells(budget).items():
+        if not configs:
+            continue
+        ests = [costs.estimate(c) for c in configs]
+        hours = sum(e.total_s for e in ests if e) / 3600
+        rows.append({"grid": name, "runs left out": "; ".join(describe(c).rsplit(" [", 1)[0] for c in configs),
+                     "estimated job-hours": round(hours, 1) if all(ests) else
+                     f"{hours:.1f} + {sum(e is None for e in ests)} unknown"})
+    if rows:
+        every = {c.key: c for configs in cut_cells(budget).values() for c in configs}
+        ests = [costs.estimate(c) for c in every.values()]
+        rows.append({"grid": "all", "runs left out": f"{len(every)} runs",
+                     "estimated job-hours": round(sum(e.total_s for e in ests if e) / 3600, 1)})
+    return pd.DataFrame(rows, columns=["grid", "runs left out", "estimated job-hours"]).set_index("grid")
+
+
 def provenance_lines(provs: Sequence[Mapping[str, Any]], what: str = "Recorded") -> list[str]:
     """Markdown lines summing up provenance records: code versions, packages, machines, dates,
     timings. Values that differ across records are listed with their counts."""

@@ -186,10 +186,11 @@ BUDGETS: dict[str, BudgetSpec] = {
     # 3 seeds; InvertedPendulum at paper scale, the other envs shortened.
     "quick": BudgetSpec(
         "quick", seeds=3, eval_envs=16,
-        # Cartpole and the MinAtar games shortened to what the cost model affords (see the Budgets page).
+        # Cartpole and the MinAtar games shortened to what the cost model affords (see the Budgets
+        # page); DQN learns Breakout within 100k frames (book/measured/dqn_learning.md).
         steps_cap={"cartpole_swingup": 30_000, "hopper": 100_000, "walker2d": 100_000,
-                   "halfcheetah": 100_000, "breakout": 200_000, "freeway": 200_000,
-                   "asterix": 200_000, "space_invaders": 200_000},
+                   "halfcheetah": 100_000, "breakout": 100_000, "freeway": 100_000,
+                   "asterix": 100_000, "space_invaders": 100_000},
         num_envs_cap=16, min_replay=None, num_evals=50, ensemble_pretrain_steps=500,
         dqn_eps_steps=50_000,
     ),

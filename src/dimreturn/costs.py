@@ -45,7 +45,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from dimreturn.config import BUDGET_NAMES, Config
 
@@ -329,8 +329,11 @@ def _probe_worker(config_dict: dict, send) -> None:
     send.close()
 
 
-def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | None = None) -> CostTable:
-    """Probe (``jobs`` at a time, each in its own process) what the table lacks for ``budget``."""
+def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | None = None,
+                    worker: Callable[[dict, Any], None] = _probe_worker) -> CostTable:
+    """Probe (``jobs`` at a time, each in its own process) what the table lacks for ``budget``.
+    A probe that fails or whose process dies is reported; the others go on. ``worker(config
+    dict, connection)`` runs in the probe's process (a test replaces it)."""
     from tqdm.auto import tqdm
 
     table = CostTable.load(table_path)
@@ -345,14 +348,18 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
                 while todo and len(running) < jobs:
                     c = todo.pop(0)
                     receive, send = context.Pipe(duplex=False)
-                    proc = context.Process(target=_probe_worker, args=(c.to_dict(), send), daemon=True)
+                    proc = context.Process(target=worker, args=(c.to_dict(), send), daemon=True)
                     proc.start()
                     send.close()
                     running[proc.sentinel] = (proc, receive, c)
                 for sentinel in multiprocessing.connection.wait(list(running)):
                     proc, receive, c = running.pop(sentinel)
-                    answer = receive.recv() if receive.poll() else ("error", f"exit code {proc.exitcode}")
+                    try:
+                        answer = receive.recv() if receive.poll() else None
+                    except EOFError:  # the probe's process died (killed, out of memory)
+                        answer = None
                     proc.join()
+                    answer = answer or ("error", f"its process ended without an answer (exit code {proc.exitcode})")
                     if answer[0] == "ok":
                         table = CostTable.load(table_path)  # another measure may have written meanwhile
                         table.add(Probe(**answer[1]))

@@ -246,15 +246,36 @@ QUICK_DQN_ENVS = ("breakout",)
 QUICK_PARTICLES = 5
 #: quick: one horizon past 5 for the methods whose plateau the paper shows there (fig:sac_mve_ivg_retrace).
 QUICK_PLATEAU = (0, 1, 3, 5, 10)
+#: quick: the horizons kept where the cost model cuts 3 (the ends of the rise the paper shows).
+QUICK_ENDS = (0, 1, 5)
 
-# The quick budget's cells: what a 2-core CPU affords (the cost model, book/measured/costs.md),
-# ordered by what the paper's findings need; the budgets page lists them with their hours.
-_QUICK_SAC = {
-    "inverted_pendulum": {"ce-oracle": QUICK_PLATEAU, "ce-ensemble": QUICK_HORIZONS, "retrace": QUICK_PLATEAU,
-                          "ae-oracle": QUICK_HORIZONS, "ae-ensemble": QUICK_HORIZONS},
-    "cartpole_swingup": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS},
+# What the paper's findings ask of the quick budget, in the order of their priority (critic
+# expansion's plateau on InvertedPendulum first, the Q3 run last) ...
+_ASKED = {
+    "sac_main": Scope(cells={
+        "inverted_pendulum": {"ce-oracle": QUICK_PLATEAU, "ce-ensemble": QUICK_HORIZONS, "retrace": QUICK_PLATEAU,
+                              "ae-oracle": QUICK_HORIZONS, "ae-ensemble": QUICK_HORIZONS},
+        "cartpole_swingup": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS}}),
+    "dqn_main": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_HORIZONS),
+    "ddpg_main": Scope(cells={"inverted_pendulum": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS}}),
+    "discount": Scope(horizons=(0, 3, 5)),
+    "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 3, 5)}}, particles=QUICK_PARTICLES),
+    "target_analysis": Scope(envs=("inverted_pendulum",)),
 }
-_QUICK_DDPG = {"inverted_pendulum": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS}}
+# ... and what quick keeps of it: the cells that fit 20 job-hours of the 2-core machine by the
+# cost model (book/measured/costs.md). Each finding keeps the cells that show it; the Budgets
+# page lists what was cut with its estimated hours (cut_cells).
+_QUICK = {
+    "sac_main": Scope(cells={
+        "inverted_pendulum": {"ce-oracle": QUICK_PLATEAU, "ce-ensemble": QUICK_ENDS, "retrace": QUICK_PLATEAU,
+                              "ae-oracle": (0, 1), "ae-ensemble": QUICK_ENDS},
+        "cartpole_swingup": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS}}),
+    "dqn_main": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_ENDS),
+    "ddpg_main": Scope(cells={"inverted_pendulum": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS}}),
+    "discount": Scope(horizons=(0, 5)),
+    "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 1)}}, particles=QUICK_PARTICLES),
+    "target_analysis": Scope(envs=("inverted_pendulum",)),
+}
 
 
 def _smoke_scope(**changes) -> Scope:
@@ -266,15 +287,15 @@ def _grids() -> dict[str, Grid]:
     sac = Grid("sac_main", "fig:sac_mve_ivg_retrace, fig:aggregated_final_performance, "
                "fig:aggregated_learning_speed, tab:computation_times",
                ("sac",), CONTINUOUS_ENVS, CONTINUOUS_METHODS, PAPER_HORIZONS,
-               scopes={"smoke": _smoke_scope(), "quick": Scope(cells=_QUICK_SAC)})
+               scopes={"smoke": _smoke_scope(), "quick": _QUICK["sac_main"]})
     ddpg = Grid("ddpg_main", "fig:ddpg_aggregated, fig:ddpg_all", ("ddpg",), CONTINUOUS_ENVS,
                 CONTINUOUS_METHODS, PAPER_HORIZONS,
-                scopes={"smoke": _smoke_scope(), "quick": Scope(cells=_QUICK_DDPG)})
+                scopes={"smoke": _smoke_scope(), "quick": _QUICK["ddpg_main"]})
     dqn = Grid("dqn_main", "fig:discrete_aggregated", ("dqn",), DISCRETE_ENVS, DQN_METHODS, DQN_HORIZONS,
                # Breakout steps deterministically; Freeway draws randomness in its step, so the
                # oracle's stored key is exercised too.
                scopes={"smoke": Scope(envs=("breakout", "freeway"), horizons=SMOKE_HORIZONS),
-                       "quick": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_HORIZONS)})
+                       "quick": _QUICK["dqn_main"]})
     # smoke: two particles run the averaging over particles; at 10, actor expansion's backward
     # pass through the simulator made it the longest run of the book. quick: critic expansion
     # through the oracle at the horizons where the single-particle runs flatten out.
@@ -282,17 +303,16 @@ def _grids() -> dict[str, Grid]:
                      ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble"), PAPER_HORIZONS,
                      particles={"ce-oracle": 30, "ce-ensemble": 30, "ae-oracle": 10, "ae-ensemble": 10},
                      scopes={"smoke": _smoke_scope(particles=2),
-                             "quick": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 3, 5)}},
-                                            particles=QUICK_PARTICLES)})
+                             "quick": _QUICK["sac_particles"]})
     discount = Grid("discount", "fig:different_discount", ("sac",), ("inverted_pendulum",),
                     ("ce-oracle", "retrace"), PAPER_HORIZONS, gammas=(0.9, 0.95, 0.99),
                     # smoke: the preset's 0.95 (those runs are sac_main's) and one other
                     scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.9, 0.95)),
-                            "quick": Scope(horizons=(0, 3, 5))})
+                            "quick": _QUICK["discount"]})
     # Q3: plain SAC (H = 0) runs that measure the H-step target distributions, for every H of
     # the analysis, at each checkpoint inside the training program.
     targets = Grid("target_analysis", "fig:sac_h_target_wasserstein", ("sac",), CONTINUOUS_ENVS,
-                   ("ce-oracle",), (0,), scopes={"smoke": _smoke_scope(), "quick": Scope(envs=("inverted_pendulum",))},
+                   ("ce-oracle",), (0,), scopes={"smoke": _smoke_scope(), "quick": _QUICK["target_analysis"]},
                    target_analysis=True)
     # Gradient statistics are logged by every SAC and DDPG run: the union of both main grids.
     gradients = Grid("gradients", "fig:expansion_selected_grads, fig:critic_grads_all, "
@@ -303,6 +323,20 @@ def _grids() -> dict[str, Grid]:
 
 #: Every named grid, by name.
 GRIDS: dict[str, Grid] = _grids()
+
+
+def cut_cells(budget: str = "quick") -> dict[str, list[Config]]:
+    """Per grid, the runs the paper's findings ask of ``budget`` that it leaves out (the cost
+    model's cut; empty at budgets without one). Runs another grid keeps are not counted."""
+    if budget != "quick":
+        return {}
+    kept = {c.key for g in GRIDS.values() for c in g.configs(budget)}
+    out = {}
+    for name, scope in _ASKED.items():
+        grid = GRIDS[name]
+        asked = dataclasses.replace(grid, scopes={**grid.scopes, budget: scope}).configs(budget)
+        out[name] = [c for c in asked if c.key not in kept]
+    return out
 
 
 def within(grid: Grid, axis: str, values):
