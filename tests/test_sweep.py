@@ -490,3 +490,15 @@ def test_cli_rejects_a_negative_horizon_before_any_training(capsys):
     with pytest.raises(SystemExit) as exited:
         dimreturn_main(["run", "--env", "inverted_pendulum", "--horizon", "-1"])
     assert exited.value.code == 2 and "--horizon must be at least 0, got -1" in capsys.readouterr().err
+
+
+def test_a_preempted_cluster_task_is_requeued_as_the_same_config():
+    """submitit calls ``checkpoint`` on preemption or timeout and submits what it returns: the same
+    task on the same config, whose run resumes from its own checkpoint (tests/test_checkpoint.py)."""
+    import submitit
+
+    task = sweep_module.ClusterTask(functools.partial(sweep_module.run_and_store, results="r"))
+    config = SMOKE[1]
+    again = task.checkpoint(config)
+    assert isinstance(again, submitit.helpers.DelayedSubmission)
+    assert again.function is task and again.args == (config,) and again.kwargs == {}
