@@ -154,6 +154,18 @@ def test_narrative_names_the_best_horizon_of_each_method():
         assert f"**{label}**: best at H={best}," in text
 
 
+def test_narrative_states_the_particles_of_the_runs_or_that_there_are_none():
+    import pandas as pd
+
+    from dimreturn.analysis import narrative
+
+    runs = pd.DataFrame({"method": ["sac", "sac-ce-oracle", "sac-ce-oracle", "sac-ae-oracle"],
+                         "horizon": [0, 1, 5, 3], "particles": [1, 5, 5, 10]})
+    assert narrative.particle_counts(runs) == ("5 particles per target for CE (oracle) at H = 1, 5; "
+                                               "10 particles per target for AE (oracle) at H = 3.")
+    assert "no runs with more than one particle" in narrative.particle_counts(runs[runs["horizon"] == 0])
+
+
 def test_stage_leaves_out_missing_prose_pages_but_never_a_notebook(tmp_path):
     executed_dir = tmp_path / "executed"
     executed_dir.mkdir()

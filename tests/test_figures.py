@@ -226,3 +226,11 @@ def test_cost_of_return(smoke):
     assert fig.axes[0].get_title() == "measured on gpu: NVIDIA H100"
     fig = F.cost_of_return(smoke, timing.drop(columns="flops_per_update"), ["sac-retrace"], reps=REPS)
     assert len(fig.axes) == 1 and points(fig.axes[0]) == ["Retrace", "H=0 (SAC)"]
+
+
+def test_a_grid_with_only_the_baseline_gets_a_panel_saying_so(smoke):
+    baseline = smoke[smoke.method == "sac"]
+    for draw in (F.learning_curves_grid, F.aggregated_learning_curves):
+        fig = draw(baseline, agent="sac", title="SAC with particles per target")
+        texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+        assert len(fig.axes) == 1 and any("no expansion runs (H > 0) in this build" in t for t in texts)

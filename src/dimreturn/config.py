@@ -147,8 +147,8 @@ class TargetAnalysis:
     def for_budget(cls, budget: str) -> "TargetAnalysis":
         if budget == "smoke":
             return cls(samples=8, particles=4, mc_horizon=8, horizons=(0, 1, 3), chunk=8)
-        if budget == "quick":
-            return cls(samples=128, particles=32, mc_horizon=100, horizons=PAPER_HORIZONS, chunk=64)
+        if budget == "quick":  # sized by the cost model: at 128 x 32 it alone was 4 job-hours
+            return cls(samples=64, particles=16, mc_horizon=100, horizons=PAPER_HORIZONS, chunk=64)
         return cls()
 
 

@@ -77,9 +77,10 @@ class Estimate:
 
 
 def family(config: Config) -> tuple:
-    """What shares one cost line over the horizon: env, agent, method, particles, and whether the
-    run measures Q3 targets (the discount and the seed count change no program's cost per seed)."""
-    return (config.env, config.agent, config.method, config.particles, config.target_analysis is not None)
+    """What shares one cost line over the horizon: env, agent, method, particles, and the Q3 target
+    analysis the run measures, if any (its size sets its cost; the discount and the seed count
+    change no program's cost per seed)."""
+    return (config.env, config.agent, config.method, config.particles, config.target_analysis)
 
 
 def kind(config: Config) -> tuple:
@@ -89,7 +90,7 @@ def kind(config: Config) -> tuple:
 
 def _plain_kind(config: Config) -> tuple:
     """The kind of ``config``'s agent at H = 0 (no expansion, one particle)."""
-    return (config.env, config.agent, config.agent, 1, config.target_analysis is not None, 0)
+    return (config.env, config.agent, config.agent, 1, config.target_analysis, 0)
 
 
 @dataclass

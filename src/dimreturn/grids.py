@@ -273,7 +273,8 @@ _QUICK = {
     "dqn_main": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_ENDS),
     "ddpg_main": Scope(cells={"inverted_pendulum": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS}}),
     "discount": Scope(horizons=(0, 5)),
-    "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 1)}}, particles=QUICK_PARTICLES),
+    # Five particles per target cost many times one even at H = 1 (the cost table): left to paper.
+    "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0,)}}, particles=QUICK_PARTICLES),
     "target_analysis": Scope(envs=("inverted_pendulum",)),
 }
 

@@ -182,8 +182,9 @@ def learning_curves_grid(table: pd.DataFrame, rows: Sequence[str] | None = None,
     IPR over seeds against env steps. Curves end (x) where fewer than ``min_alive`` of the seeds
     are alive. Axes: rows x (1 + envs); lines per panel: one per H present."""
     rows, agent = _default_rows(table, rows, agent)
-    if not rows:
-        raise ValueError("no expansion runs (H > 0) to draw")
+    if not rows:  # the budget's grid runs only the baseline: say so in the figure's place
+        return unavailable("no expansion runs (H > 0) in this build: its budget runs only the baseline",
+                           title or "learning curves")
     fam = ag.with_baseline(table, rows, baseline)
     envs = _order_envs(fam["env"].unique() if envs is None else [e for e in envs if e in set(fam["env"])])
     horizons = _horizons(fam, horizons)
@@ -247,8 +248,9 @@ def aggregated_learning_curves(table: pd.DataFrame, methods: Sequence[str] | Non
     normalized return over (seed, env) pairs with its ``confidence`` stratified-bootstrap CI
     against training progress. Axes: one per method; lines: one per H present."""
     methods, agent = _default_rows(table, methods, agent)
-    if not methods:
-        raise ValueError("no expansion runs (H > 0) to draw")
+    if not methods:  # the budget's grid runs only the baseline: say so in the figure's place
+        return unavailable("no expansion runs (H > 0) in this build: its budget runs only the baseline",
+                           title or "aggregated learning curves")
     agg = ag.aggregate_curves(table, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
                               diverged=diverged, envs=envs, horizons=horizons)
     horizons = _horizons(agg, horizons)

@@ -102,6 +102,20 @@ def per_env_final(stats: pd.DataFrame) -> str:
     return _bullets(lines)
 
 
+def particle_counts(curves: pd.DataFrame) -> str:
+    """The particles per target of the runs with more than one, per method and its horizons; or
+    that the build has none (its budget leaves them out, the Budgets page says why)."""
+    several = curves[(curves["particles"] > 1) & (curves["horizon"] > 0)]
+    if several.empty:
+        return ("This build has no runs with more than one particle per target: its budget leaves them "
+                "out (the Budgets page says why), so only the H = 0 baseline is drawn.")
+    parts = []
+    for (method, n), d in several.groupby(["method", "particles"], sort=False):
+        hs = ", ".join(str(h) for h in sorted(d["horizon"].unique()))
+        parts.append(f"{int(n)} particles per target for {method_label(method, agent=False)} at H = {hs}")
+    return "; ".join(parts) + "."
+
+
 def particles_vs_single(single: pd.DataFrame, particles: pd.DataFrame) -> str:
     """Final performance with one particle against several per target, per method and H > 0."""
     merged = single.merge(particles, on=["method", "horizon"], suffixes=("_1", "_p"))
