@@ -502,3 +502,11 @@ def test_a_preempted_cluster_task_is_requeued_as_the_same_config():
     again = task.checkpoint(config)
     assert isinstance(again, submitit.helpers.DelayedSubmission)
     assert again.function is task and again.args == (config,) and again.kwargs == {}
+
+
+def test_a_stored_record_names_the_load_of_the_machine_as_its_run_started(tmp_path):
+    outcome = sweep_module.run_and_store(SMOKE[0], tmp_path / "r", run_fn=FakeRun(str(tmp_path / "m")),
+                                         compilation_cache=False)
+    assert outcome.status == "done"
+    load = Store(tmp_path / "r").provenance(SMOKE[0])["load_before"]
+    assert isinstance(load, float) and load >= 0.0

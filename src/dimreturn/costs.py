@@ -391,6 +391,15 @@ def stored_runs(results: str | os.PathLike, budget: str) -> list[tuple[Config, f
     return runs
 
 
+def _load_before(record: Path) -> str:
+    """The machine's 1-minute load average as the record's run started, as its provenance has it."""
+    try:
+        load = json.loads((record / "provenance.json").read_text()).get("load_before")
+    except (OSError, ValueError):
+        load = None
+    return "not recorded" if load is None else f"{float(load):.1f}"
+
+
 def plan_hours(configs: Sequence[Config], table: CostTable, jobs: int) -> tuple[float, float, list[Config]]:
     """(job-hours, wall hours on ``jobs`` slots longest first, configs without an estimate): the
     sweep's own schedule (:func:`dimreturn.plan.plan_deadline`) with this table's estimates."""
@@ -434,12 +443,18 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
         rows = table.check(stored_runs(results, budget))
         if rows:
             errors = [abs(r["error"]) for r in rows]
-            lines += ["", f"Estimates against {len(rows)} whole runs of `{results}` (compile + run): median absolute "
-                      f"error {statistics.median(errors):.0%}, largest {max(errors):.0%}.", "",
-                      "| run | estimate | estimated s | measured s | error |", "|---|---|---|---|---|"]
+            from dimreturn.store import Store
+
+            store = Store(results)
+            lines += ["", f"Estimates against {len(rows)} whole runs of `{results}` (compile + run, wall-clock): "
+                      f"median absolute error {statistics.median(errors):.0%}, largest {max(errors):.0%}. A run made "
+                      "while the machine ran more processes than it has cores takes longer than its estimate; "
+                      "the load average as the run started is in its provenance where it was recorded.", "",
+                      "| run | estimate | estimated s | measured s | error | load before |", "|---|---|---|---|---|---|"]
             for r in rows:
+                load = _load_before(store.root / r["key"])
                 lines.append(f"| {r['name']} | {r['source']} | {r['compile_est'] + r['run_est']:.0f} "
-                             f"| {r['compile'] + r['run']:.0f} | {r['error']:+.0%} |")
+                             f"| {r['compile'] + r['run']:.0f} | {r['error']:+.0%} | {load} |")
     return "\n".join(lines) + "\n"
 
 

@@ -37,6 +37,7 @@ import functools
 import importlib
 import multiprocessing
 import multiprocessing.connection
+import os
 import re
 import signal
 import subprocess
@@ -132,10 +133,11 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
     try:
         if compilation_cache is not False:
             enable_compilation_cache(None if compilation_cache in (None, True) else compilation_cache)
+        load_before = os.getloadavg()[0]  # the cost report tells runs made on a crowded machine
         result = (run_fn or train_run)(config, progress=progress)
         if result.config.key != config.key:
             raise ValueError(f"the run function returned a result for config {result.config.key}, not {config.key}")
-        store.save(result, provenance.collect())
+        store.save(result, {**provenance.collect(), "load_before": load_before})
         checkpoint.remove(config)
     except Exception as error:
         return _failed(store, config, error)
