@@ -271,7 +271,7 @@ def test_final_performance_gap_is_zero_for_identical_runs():
 # ----- tables ---------------------------------------------------------------------------------
 def test_hyperparameter_table_comes_from_the_config():
     raw = tables.hyperparameter_table(formatted=False)
-    assert list(raw.columns) == ["InvertedPendulum", "Cartpole", "Hopper", "Walker2d", "HalfCheetah"]
+    assert list(raw.columns) == ["InvertedPendulum", "Cartpole SwingUp", "Hopper", "Walker2d", "HalfCheetah"]
     assert list(raw.index[:10]) == [label for label, _ in tables._PAPER_ROWS]
     for env, col in zip(CONTINUOUS_ENVS, raw.columns):
         cfg = Config(env=env, budget="paper")

@@ -21,6 +21,12 @@ from typing import Any, Mapping
 CONTINUOUS_ENVS = ("inverted_pendulum", "cartpole_swingup", "hopper", "walker2d", "halfcheetah")
 DISCRETE_ENVS = ("breakout", "freeway", "asterix", "space_invaders")
 ENVS = CONTINUOUS_ENVS + DISCRETE_ENVS
+#: The envs' names in the paper's spelling, for figures and tables.
+ENV_LABELS = {
+    "inverted_pendulum": "InvertedPendulum", "cartpole_swingup": "Cartpole SwingUp", "hopper": "Hopper",
+    "walker2d": "Walker2d", "halfcheetah": "HalfCheetah", "breakout": "Breakout", "freeway": "Freeway",
+    "asterix": "Asterix", "space_invaders": "SpaceInvaders",
+}
 AGENTS = ("sac", "ddpg", "dqn")
 EXPANSIONS = ("none", "critic", "actor", "retrace")
 MODELS = ("oracle", "ensemble")

@@ -26,16 +26,11 @@ from matplotlib.lines import Line2D
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond
+from dimreturn.config import ENV_LABELS, PAPER_HORIZONS
 
-ENV_LABELS = {
-    "inverted_pendulum": "InvertedPendulum", "cartpole_swingup": "Cartpole SwingUp", "hopper": "Hopper",
-    "walker2d": "Walker2d", "halfcheetah": "HalfCheetah", "breakout": "Breakout", "freeway": "Freeway",
-    "asterix": "Asterix", "space_invaders": "SpaceInvaders",
-}
 ENV_ORDER = tuple(ENV_LABELS)
 #: Okabe-Ito, the colour-blind-safe qualitative palette, for series that are not horizons.
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#F0E442", "#000000")
-PAPER_HORIZONS = (0, 1, 3, 5, 10, 20, 30)
 BASELINE_COLOR = "#000000"
 AGG_FACE = "#ebebeb"  # the paper's grey background of aggregated panels
 

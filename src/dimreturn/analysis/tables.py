@@ -15,14 +15,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from dimreturn.config import CONTINUOUS_ENVS, ENV_PRESETS, Config
+from dimreturn.config import CONTINUOUS_ENVS, ENV_LABELS, ENV_PRESETS, Config
 
-#: Column labels for envs, in the paper's spelling.
-ENV_LABELS = {
-    "inverted_pendulum": "InvertedPendulum", "cartpole_swingup": "Cartpole", "hopper": "Hopper",
-    "walker2d": "Walker2d", "halfcheetah": "HalfCheetah", "breakout": "Breakout", "freeway": "Freeway",
-    "asterix": "Asterix", "space_invaders": "SpaceInvaders",
-}
 #: The paper's env groups of tab:computation_times (Hopper and Walker2d share a row group).
 ENV_GROUPS = {
     "inverted_pendulum": "InvertedPendulum", "cartpole_swingup": "Cartpole SwingUp",
