@@ -480,8 +480,8 @@ def cut_table(budget: str):
     from dimreturn.grids import cut_cells
     from dimreturn.sweep import describe
 
-    rows = []
-    for name, configs in cut_cells(budget).items():
+    cut, rows = cut_cells(budget), []
+    for name, configs in cut.items():
         if not configs:
             continue
         ests = [costs.estimate(c) for c in configs]
@@ -490,7 +490,7 @@ def cut_table(budget: str):
                      "estimated job-hours": round(hours, 1) if all(ests) else
                      f"{hours:.1f} + {sum(e is None for e in ests)} unknown"})
     if rows:
-        every = {c.key: c for configs in cut_cells(budget).values() for c in configs}
+        every = {c.key: c for configs in cut.values() for c in configs}
         ests = [costs.estimate(c) for c in every.values()]
         rows.append({"grid": "all", "runs left out": f"{len(every)} runs",
                      "estimated job-hours": round(sum(e.total_s for e in ests if e) / 3600, 1)})
