@@ -1,0 +1,89 @@
+"""Fingerprints of every smoke run: the tool that proves a change "bit-identical at smoke".
+
+Trains each config of every grid at the smoke budget (26 runs, a few minutes on two cores) and
+the appendix-A identity on one of them, and writes, per run, a SHA-256 of its metric table (every
+column, every value, in order) and its seeds' fates. Run it before and after a change on the same
+machine and compare; equal files mean no smoke metric moved (the persistent compilation cache is on, so
+programs the change left alone are not compiled again)::
+
+    .venv/bin/python tests/fingerprint.py before.json    # on the old code
+    .venv/bin/python tests/fingerprint.py after.json     # on the new code
+    .venv/bin/python tests/fingerprint.py --compare before.json after.json
+
+Bit-identity holds on one machine and one set of packages (XLA's CPU code differs between
+processors), so both files must come from the same machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def digest(table: pd.DataFrame) -> str:
+    """SHA-256 over the column names, dtypes and raw bytes of ``table`` (NaN compares equal)."""
+    h = hashlib.sha256()
+    for col in table.columns:
+        values = np.ascontiguousarray(table[col].to_numpy())
+        h.update(f"{col}:{values.dtype}:{values.shape}".encode())
+        h.update(values.tobytes())
+    return h.hexdigest()
+
+
+def fingerprints() -> dict[str, dict]:
+    from tqdm.auto import tqdm
+
+    from dimreturn.analysis import appendix_a
+    from dimreturn.compile_cache import enable_compilation_cache
+    from dimreturn.costs import budget_configs
+    from dimreturn.train import Train
+
+    enable_compilation_cache()  # an unchanged program is read back instead of compiled again
+
+    configs = sorted(budget_configs("smoke"), key=lambda c: c.key)
+    out = {}
+    for config in tqdm(configs, desc="smoke runs"):
+        result = Train(config).run(progress=False)
+        out[config.key] = {"run": f"{config.method} {config.env} H={config.horizon} P={config.particles} "
+                                  f"gamma={config.gamma}",
+                           "metrics": digest(result.metrics),
+                           "seeds": [[s.seed, s.status, s.terminated_at] for s in result.seeds]}
+    identity_of = next(c for c in configs if c.agent == "sac" and c.method == "sac")
+    table = appendix_a.on_policy_identity(identity_of, horizons=(1, 3), windows=16)
+    out["appendix_a"] = {"run": f"on_policy_identity of {identity_of.key}", "metrics": digest(table)}
+    return out
+
+
+def compare(before: Path, after: Path) -> int:
+    a, b = json.loads(before.read_text()), json.loads(after.read_text())
+    moved = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    for k in moved:
+        print(f"differs: {k} ({(a.get(k) or b.get(k))['run']})")
+    print(f"{len(set(a) | set(b)) - len(moved)} of {len(set(a) | set(b))} identical")
+    return 1 if moved else 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("paths", nargs="+", type=Path, help="OUT.json, or BEFORE.json AFTER.json with --compare")
+    parser.add_argument("--compare", action="store_true")
+    args = parser.parse_args(argv)
+    if args.compare:
+        if len(args.paths) != 2:
+            parser.error("--compare takes two files: BEFORE.json AFTER.json")
+        return compare(*args.paths)
+    if len(args.paths) != 1:
+        parser.error("give one output file")
+    args.paths[0].write_text(json.dumps(fingerprints(), indent=1, sort_keys=True) + "\n")
+    print(f"wrote {args.paths[0]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
