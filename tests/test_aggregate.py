@@ -13,7 +13,7 @@ from rliable import metrics
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import synthetic as syn
 from dimreturn.analysis import tables
-from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config
+from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config, parse_method
 
 STEPS = [100, 200, 300, 400]
 
@@ -22,7 +22,7 @@ def make_table(spec: dict, steps=STEPS, gamma: float = 0.99) -> pd.DataFrame:
     """spec: {(env, method, H): {seed: [eval_return per step, possibly shorter = diverged]}}."""
     rows = []
     for (env, method, h), seeds in spec.items():
-        agent, expansion, model = syn.parse_method(method)
+        agent, expansion, model = parse_method(method)
         for seed, values in seeds.items():
             for step, v in zip(steps, values):
                 rows.append(dict(env=env, agent=agent, expansion=expansion, model=model, horizon=h, particles=1,

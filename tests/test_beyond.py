@@ -15,7 +15,7 @@ from test_aggregate import make_table
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond, narrative, tidy
 from dimreturn.analysis import synthetic as syn
-from dimreturn.config import Config
+from dimreturn.config import Config, parse_method
 
 REPS = 60
 
@@ -149,7 +149,7 @@ def test_cost_table_known_answer(synthetic):
     perf = ag.final_performance(synthetic, reps=REPS).set_index(["method", "horizon"])
     pd.testing.assert_frame_equal(out[["estimate", "lo", "hi"]], perf[["estimate", "lo", "hi"]])
     for (method, h), row in out.iterrows():
-        expansion = syn.parse_method(method)[1] if h else "none"
+        expansion = parse_method(method)[1] if h else "none"
         assert row["seconds_per_transition"] == pytest.approx(syn.seconds_per_transition(expansion, h))
         assert row["flops_per_update"] == pytest.approx(1e6 * syn.seconds_per_transition(expansion, h) / 1e-4)
         assert row["n_timed"] == 2 and row["device"] == "NVIDIA H100"

@@ -2,7 +2,7 @@
 
 import pytest
 
-from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config, TargetAnalysis
+from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config, TargetAnalysis, parse_method
 from dimreturn.grids import GRIDS, Grid, get_grid
 
 
@@ -245,3 +245,16 @@ def test_record_keys_are_the_committed_ones():
         for budget in now[grid]:
             added, gone = set(now[grid][budget]) - set(then[grid][budget]), set(then[grid][budget]) - set(now[grid][budget])
             assert not added and not gone, f"{grid} at {budget}: {len(added)} keys new, {len(gone)} gone"
+
+
+def test_a_method_label_names_its_config_and_parses_back():
+    # one vocabulary: every run's label is built from, and parses back to, its config's fields
+    seen = set()
+    for grid in GRIDS.values():
+        for budget in ("smoke", "paper"):
+            for c in grid.configs(budget):
+                assert parse_method(c.method) == (c.agent, c.expansion, c.model)
+                seen.add(c.method)
+    assert {"sac", "sac-ce-oracle", "sac-ae-ensemble", "ddpg-retrace", "dqn-ce-oracle", "dqn-retrace"} <= seen
+    with pytest.raises(KeyError):
+        parse_method("sac-mve-oracle")

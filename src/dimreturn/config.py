@@ -34,6 +34,38 @@ BUDGET_NAMES = ("smoke", "quick", "paper")
 PAPER_HORIZONS = (0, 1, 3, 5, 10, 20, 30)
 DQN_HORIZONS = (0, 1, 3, 5, 10)
 
+#: The expansion methods, the paper's rows: label -> (expansion, model) of a config, in the row
+#: order of the paper's learning-curve figures (CE oracle, CE NN, Retrace, AE oracle, AE NN). A
+#: run's full label prefixes its agent (:func:`method_name`): ``sac-ce-oracle``, ``dqn-retrace``.
+METHODS: dict[str, tuple[str, str | None]] = {
+    "ce-oracle": ("critic", "oracle"),
+    "ce-ensemble": ("critic", "ensemble"),
+    "retrace": ("retrace", None),
+    "ae-oracle": ("actor", "oracle"),
+    "ae-ensemble": ("actor", "ensemble"),
+}
+CONTINUOUS_METHODS = tuple(METHODS)
+#: DQN has no actor, so no actor expansion; the paper runs no learned model for it.
+DQN_METHODS = ("ce-oracle", "retrace")
+#: tab:computation_times lists the methods in another order: the model-based ones, then Retrace.
+TIME_TABLE_METHODS = ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble", "retrace")
+_EXPANSION_SHORT = {"none": "", "critic": "ce", "actor": "ae", "retrace": "retrace"}
+
+
+def method_name(agent: str, expansion: str, model: str | None) -> str:
+    """A run's label: ('sac', 'critic', 'oracle') -> 'sac-ce-oracle'; ('sac', 'none', None) -> 'sac'."""
+    short = _EXPANSION_SHORT[expansion]
+    return "-".join([agent] + ([short] if short else []) + ([model] if model else []))
+
+
+def parse_method(name: str) -> tuple[str, str, str | None]:
+    """The inverse of :func:`method_name`: 'sac-ce-oracle' -> ('sac', 'critic', 'oracle')."""
+    agent, *rest = name.split("-")
+    if not rest:
+        return agent, "none", None
+    expansion = {v: k for k, v in _EXPANSION_SHORT.items() if v}[rest[0]]
+    return agent, expansion, (rest[1] if len(rest) > 1 else None)
+
 #: Bumped whenever the meaning of a stored record changes; part of every record key.
 SCHEMA_VERSION = 1
 
@@ -374,9 +406,7 @@ class Config:
     @property
     def method(self) -> str:
         """The paper's row label: 'sac', 'sac-ce-oracle', 'ddpg-ae-ensemble', 'dqn-retrace', ..."""
-        short = {"none": "", "critic": "ce", "actor": "ae", "retrace": "retrace"}[self.expansion]
-        parts = [self.agent] + ([short] if short else []) + ([self.model] if self.model else [])
-        return "-".join(parts)
+        return method_name(self.agent, self.expansion, self.model)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -19,20 +19,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
-from dimreturn.config import (BUDGET_NAMES, CONTINUOUS_ENVS, DISCRETE_ENVS, DQN_HORIZONS,
-                              PAPER_HORIZONS, Config, TargetAnalysis)
-
-#: A grid's method labels (the paper's rows), as (expansion, model) of the config. The label is
-#: :attr:`Config.method` without the agent: ``sac-ce-oracle`` is method ``ce-oracle`` of SAC.
-METHODS: dict[str, tuple[str, str | None]] = {
-    "ce-oracle": ("critic", "oracle"),
-    "ce-ensemble": ("critic", "ensemble"),
-    "ae-oracle": ("actor", "oracle"),
-    "ae-ensemble": ("actor", "ensemble"),
-    "retrace": ("retrace", None),
-}
-CONTINUOUS_METHODS = ("ce-oracle", "ce-ensemble", "retrace", "ae-oracle", "ae-ensemble")
-DQN_METHODS = ("ce-oracle", "retrace")
+from dimreturn.config import (BUDGET_NAMES, CONTINUOUS_ENVS, CONTINUOUS_METHODS, DISCRETE_ENVS, DQN_HORIZONS,
+                              DQN_METHODS, METHODS, PAPER_HORIZONS, Config, TargetAnalysis)
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,8 @@ import numpy as np
 import pandas as pd
 from rliable import library as rly
 
+from dimreturn.config import CONTINUOUS_METHODS
+
 #: Columns that identify a run when a table has no ``key`` column.
 RUN_COLUMNS = ("env", "agent", "expansion", "model", "horizon", "particles", "gamma", "budget", "method")
 #: How a diverged seed is scored after its termination (see the module docstring).
@@ -71,8 +73,6 @@ DIVERGED_RULES = ("zero", "last", "drop")
 NEVER_REACHED = 125.0
 #: Fraction trimmed at each end by the IQM.
 IQM_TRIM = 0.25
-#: Paper order of the method rows (per agent prefix).
-METHOD_ORDER = ("ce-oracle", "ce-ensemble", "retrace", "ae-oracle", "ae-ensemble")
 
 Selector = Mapping[str, Any] | Callable[[pd.DataFrame], pd.Series] | None
 
@@ -207,8 +207,8 @@ def present_methods(table: pd.DataFrame, agent: str | None = None) -> list[str]:
     found = table.loc[table["horizon"] > 0, "method"].dropna().unique().tolist()
     if agent is not None:
         found = [m for m in found if method_agent(m) == agent]
-    rank = {f"{method_agent(m)}-{s}": i for m in found for i, s in enumerate(METHOD_ORDER)}
-    return sorted(found, key=lambda m: (method_agent(m), rank.get(m, len(METHOD_ORDER)), m))
+    rank = {f"{method_agent(m)}-{s}": i for m in found for i, s in enumerate(CONTINUOUS_METHODS)}
+    return sorted(found, key=lambda m: (method_agent(m), rank.get(m, len(CONTINUOUS_METHODS)), m))
 
 
 def with_baseline(table: pd.DataFrame, methods: Sequence[str], baseline: Selector = None) -> pd.DataFrame:

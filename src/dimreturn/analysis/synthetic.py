@@ -14,25 +14,16 @@ import hashlib
 import numpy as np
 import pandas as pd
 
-from dimreturn.config import ENV_PRESETS
+from dimreturn import config
+from dimreturn.config import CONTINUOUS_METHODS, ENV_PRESETS, parse_method
 
 #: Return scale of each env in the synthetic curves (roughly the paper's SAC returns).
 _SCALE = {"inverted_pendulum": 1000.0, "cartpole_swingup": 800.0, "hopper": 3000.0,
           "walker2d": 4000.0, "halfcheetah": 9000.0, "breakout": 10.0, "freeway": 50.0,
           "asterix": 17.0, "space_invaders": 43.0}
 
-SAC_METHODS = ("sac-ce-oracle", "sac-ce-ensemble", "sac-retrace", "sac-ae-oracle", "sac-ae-ensemble")
-DQN_METHODS = ("dqn-ce-oracle", "dqn-retrace")
-
-
-def parse_method(method: str) -> tuple[str, str, str | None]:
-    """'sac-ce-oracle' -> ('sac', 'critic', 'oracle'); 'sac' -> ('sac', 'none', None)."""
-    parts = method.split("-")
-    agent, rest = parts[0], parts[1:]
-    if not rest:
-        return agent, "none", None
-    expansion = {"ce": "critic", "ae": "actor", "retrace": "retrace"}[rest[0]]
-    return agent, expansion, (rest[1] if len(rest) > 1 else None)
+SAC_METHODS = tuple(f"sac-{m}" for m in CONTINUOUS_METHODS)
+DQN_METHODS = tuple(f"dqn-{m}" for m in config.DQN_METHODS)
 
 
 def _key(*parts) -> str:

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from dimreturn.config import CONTINUOUS_ENVS, ENV_LABELS, ENV_PRESETS, Config
+from dimreturn.config import CONTINUOUS_ENVS, ENV_LABELS, ENV_PRESETS, TIME_TABLE_METHODS, Config
 
 #: The paper's env groups of tab:computation_times (Hopper and Walker2d share a row group).
 ENV_GROUPS = {
@@ -26,7 +26,6 @@ ENV_GROUPS = {
 
 # (row label, where the value lives): "cfg.<field>" on the Config, "agent.<field>" on its
 # ContinuousHyper / DQNHyper, "model.<field>" on the EnsembleHyper of an ensemble config.
-_TIME_METHOD_ORDER = ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble", "retrace")
 _PAPER_ROWS = [  # tab:hyper_parameters, in the paper's order
     ("policy learning rate", "agent.actor_lr"), ("critic learning rate", "agent.critic_lr"),
     ("α learning rate", "agent.alpha_lr"), ("target network τ", "agent.tau"),
@@ -170,7 +169,7 @@ def computation_time_table(records: pd.DataFrame, *, include_compile: bool = Fal
     order = {g: i for i, g in enumerate(dict.fromkeys(groups.values()))}
     from dimreturn.analysis.figures import method_label  # labels shared with the figures
 
-    method_rank = {m: i for i, m in enumerate(_TIME_METHOD_ORDER)}
+    method_rank = {m: i for i, m in enumerate(TIME_TABLE_METHODS)}
 
     def sort_key(idx):
         if idx.name == "group":
