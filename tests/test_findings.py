@@ -1,0 +1,125 @@
+"""The paper's findings checked against data: each verdict on tables whose answer is known by
+construction (a gap whose CI lies above, below or across the margin; targets whose variance
+grows, stays or falls with H; the synthetic curves' growing actor gradients)."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dimreturn.analysis import beyond, findings
+from dimreturn.analysis import synthetic as syn
+from dimreturn.analysis.findings import FAILS, HOLDS, UNMEASURED, UNSETTLED, Finding
+
+
+def gap(*rows):
+    return pd.DataFrame([dict(horizon=h, estimate=e, lo=lo, hi=hi, n_envs=1) for h, e, lo, hi in rows])
+
+
+@pytest.mark.parametrize("rows, verdict", [
+    ([(1, 0.02, -0.05, 0.08), (5, 0.0, -0.09, 0.1)], HOLDS),      # every CI at most the margin
+    ([(1, 0.02, -0.05, 0.08), (5, 0.3, 0.15, 0.45)], FAILS),      # H = 5: oracle clearly ahead
+    ([(1, 0.02, -0.05, 0.08), (5, 0.1, -0.05, 0.25)], UNSETTLED),  # H = 5: the CI spans the margin
+])
+def test_model_accuracy_verdict_from_the_gap_and_the_margin(rows, verdict):
+    f = findings.model_accuracy(gap(*rows))
+    assert f.verdict == verdict
+    assert "H = 5" in f.evidence and "margin of 0.1" in f.evidence
+
+
+def test_a_finding_without_data_says_not_measured():
+    assert findings.model_accuracy(gap()).verdict == UNMEASURED
+    assert findings.retrace_matches_model(gap()).verdict == UNMEASURED
+    assert findings.target_variance_grows(pd.DataFrame(columns=["horizon"])).verdict == UNMEASURED
+    with pytest.raises(ValueError, match="allowed are holds"):
+        Finding("a claim", "maybe", "")
+
+
+@pytest.mark.parametrize("rows, verdict", [
+    ([(1, -0.02, -0.08, 0.05)], HOLDS),      # Retrace at most marginally worse
+    ([(1, -0.4, -0.6, -0.2)], FAILS),        # Retrace clearly worse
+    ([(1, -0.1, -0.3, 0.1)], UNSETTLED),
+])
+def test_retrace_against_the_learned_model(rows, verdict):
+    f = findings.retrace_matches_model(gap(*rows), seconds={1: (0.01, 0.05)})
+    assert f.verdict == verdict
+    assert "×5 at H = 1" in f.evidence
+
+
+def targets(scale_of_h, checkpoints=12, seed=0):
+    rng = np.random.default_rng(seed)
+    return pd.DataFrame([dict(env="inverted_pendulum", checkpoint=c, horizon=h,
+                              target_var=scale_of_h(h) * rng.lognormal(0, 0.3))
+                         for c in range(checkpoints) for h in (0, 1, 5, 10)])
+
+
+@pytest.mark.parametrize("scale, verdict", [(lambda h: (1 + h) ** 2, HOLDS), (lambda h: 1 / (1 + h), FAILS)])
+def test_target_variance_growth_with_a_bootstrap_over_checkpoints(scale, verdict):
+    f = findings.target_variance_grows(targets(scale), reps=500)
+    assert f.verdict == verdict
+    assert "H = 10 over H = 0" in f.evidence and "12 checkpoints" in f.evidence
+
+
+def test_a_variance_that_does_not_grow_is_mostly_not_settled():
+    # the 95 % CI of a flat truth covers 1 in most draws (here 20 independent tables)
+    verdicts = [findings.target_variance_grows(targets(lambda h: 1.0, seed=s), reps=300).verdict for s in range(20)]
+    assert verdicts.count(UNSETTLED) >= 16
+
+
+def test_target_variance_of_the_synthetic_analysis_table_without_env_column():
+    assert findings.target_variance_grows(syn.target_checkpoints(checkpoints=8), reps=300).verdict == HOLDS
+
+
+def test_gradients_that_grow_or_shrink_with_the_horizon():
+    # synthetic: actor gradient std ~ exp(H / 6) for actor expansion, critic's ~ 1 + H / 10
+    curves = syn.learning_curves(envs=("inverted_pendulum",), horizons=(0, 1, 5, 10), seeds=6, num_evals=8,
+                                 diverge=False)
+    grows = findings.gradients_grow(curves, "sac-ae-oracle", reps=500)
+    assert grows.verdict == HOLDS and "H = 10 over H = 0" in grows.evidence
+    assert findings.gradients_grow(curves, "sac-ae-ensemble", kind="critic", reps=500).verdict == HOLDS
+    shrinking = curves.assign(actor_grad_std=curves["actor_grad_std"] / np.exp(curves["horizon"] / 2.0))
+    assert findings.gradients_grow(shrinking, "sac-ae-oracle", reps=500).verdict == FAILS
+    assert findings.gradients_grow(curves.iloc[:0], "sac-ae-oracle").verdict == UNMEASURED
+
+
+def saturation(verdicts, all_verdict=None):
+    rows = [dict(env=e, method="sac-ce-oracle", horizons="0, 1, 5", best=1, best_estimate=1.1, best_lo=1.0,
+                 best_hi=1.2, saturating=1, degrades=False, verdict=v) for e, v in verdicts.items()]
+    if all_verdict:
+        rows.append({**rows[0], "env": "all", "verdict": all_verdict})
+    return pd.DataFrame(rows)
+
+
+def test_the_horizon_verdict_is_the_aggregated_rows_where_there_is_one():
+    two = {"inverted_pendulum": "agrees", "cartpole_swingup": "cannot tell"}
+    assert findings.stops_with_horizon(saturation(two, "agrees"), "sac-ce-oracle", "c").verdict == HOLDS
+    assert findings.stops_with_horizon(saturation(two), "sac-ce-oracle", "c").verdict == UNSETTLED
+    bad = {"inverted_pendulum": "agrees", "cartpole_swingup": "disagrees"}
+    assert findings.stops_with_horizon(saturation(bad), "sac-ce-oracle", "c").verdict == FAILS
+    assert findings.stops_with_horizon(saturation(bad), "sac-retrace", "c").verdict == UNMEASURED
+
+
+def test_the_horizon_verdict_on_curves_that_stop_or_keep_rising():
+    # synthetic CE (oracle): the return still rises a little from H = 5 to 10 (gain ~ 1 - exp(-H / 2)),
+    # which 9 seeds resolve: the claim "stops by about H = 5" does not hold for these curves
+    rising = syn.learning_curves(envs=("inverted_pendulum", "hopper"), methods=("sac-ce-oracle",),
+                                 horizons=(0, 1, 3, 5, 10), seeds=9, num_evals=10, diverge=False)
+    sat = beyond.saturating_horizon(rising, ["sac-ce-oracle"], reps=300)
+    f = findings.stops_with_horizon(sat, "sac-ce-oracle", "CE stops by about H = 5.")
+    assert f.verdict == FAILS and "over all envs: saturating H = 10" in f.evidence
+    # the same runs with H = 10 a copy of H = 5: the return stops at H = 5 at the latest
+    flat = rising[rising["horizon"] != 10]
+    h5 = flat[flat["horizon"] == 5]
+    flat = pd.concat([flat, h5.assign(horizon=10, key=h5["key"] + "-10")], ignore_index=True)
+    sat = beyond.saturating_horizon(flat, ["sac-ce-oracle"], reps=300)
+    assert findings.stops_with_horizon(sat, "sac-ce-oracle", "CE stops by about H = 5.").verdict == HOLDS
+
+
+def test_one_claim_over_several_runs_combines_their_verdicts():
+    held = Finding("c", HOLDS, "a")
+    unsure = Finding("c", UNSETTLED, "b")
+    assert findings.all_of("c", {"γ = 0.9": held, "γ = 0.99": held}).verdict == HOLDS
+    assert findings.all_of("c", {"γ = 0.9": held, "γ = 0.99": unsure}).verdict == UNSETTLED
+    assert findings.all_of("c", {"γ = 0.9": held, "γ = 0.99": Finding("c", FAILS, "")}).verdict == FAILS
+    assert findings.all_of("c", {"x": Finding("c", UNMEASURED, "none")}).verdict == UNMEASURED
+    text = findings.summary({"F1": held})
+    assert text.startswith("- **F1.** **The paper:** c **This run:** holds.")
