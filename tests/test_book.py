@@ -2,7 +2,7 @@
 chapters promise and no error output, and every page loads in a headless Chromium.
 
 The notebooks share one results store for the whole session, across pytest-xdist workers, so a
-config two pages need is trained once (the book's per-key locks make the second page wait for
+config two pages need is trained once (the store's per-key lock makes the second page wait for
 the record and read it). ``xdist_group`` keeps each half of the book on one worker, ordered so
 that the grids one half reuses are trained by the other half first; run with
 ``-n 2 --dist loadgroup`` (``make test``). Without xdist everything runs in order.
@@ -25,6 +25,7 @@ import nbformat
 import pytest
 
 from dimreturn import book
+from dimreturn.book import driver
 
 BUDGET = "smoke"
 
@@ -42,7 +43,7 @@ def test_order_covers_every_chapter():
 
 
 def test_toc_lists_every_chapter_and_only_existing_notebooks():
-    files = book.toc_files()
+    files = driver.toc_files()
     notebooks = [f.split("/", 1)[1] for f in files if f.startswith("notebooks/")]
     assert notebooks == [c.name for c in book.CHAPTERS]
     for c in book.CHAPTERS:
@@ -95,27 +96,35 @@ def test_a_failed_run_stops_the_page(tmp_path):
         page.runs("discount")
 
 
-_CONCURRENT = """
-import sys
-from dimreturn import book
-from dimreturn.sweep import sweep
-from sweep_fakes import FakeRun
-results, marks = sys.argv[1], sys.argv[2]
-summary = sweep("sac_main", "smoke", results=results, progress=False, verbose=False,
-                run_fn=book.LockedRun(results, FakeRun(marks, seconds=1.0)))
-assert summary.ok, str(summary)
-"""
+def test_a_record_trained_from_a_page_is_written_once(tmp_path, monkeypatch):
+    from sweep_fakes import FakeRun
+
+    from dimreturn.store import Store
+
+    saved, save = [], Store.save
+
+    def counted(self, result, provenance=None):
+        saved.append(result.config.key)
+        return save(self, result, provenance)
+
+    monkeypatch.setattr(Store, "save", counted)
+    page = book.Page("discount", budget=BUDGET, results=tmp_path / "r", run_fn=FakeRun(str(tmp_path / "m")))
+    page.runs("discount")
+    keys = sorted(c.key for c in page.grid_configs["discount"])
+    assert sorted(saved) == keys and page.computed == len(keys)
+    store = Store(tmp_path / "r")
+    assert all("load_before" in store.provenance(c) for c in page.grid_configs["discount"])  # run_and_store's write
+    assert list((tmp_path / "r" / ".tmp").iterdir()) == []  # no staged copy left behind
 
 
-def test_two_processes_needing_the_same_configs_train_each_once(tmp_path):
+def test_the_notebook_api_does_not_import_the_build_driver():
     import sys
 
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-c", _CONCURRENT, str(tmp_path / "results"), str(tmp_path / "marks")]
-    procs = [subprocess.Popen(cmd, env=env) for _ in range(2)]
-    assert [p.wait(timeout=300) for p in procs] == [0, 0]
-    starts = [m.name.split(".")[0] for m in (tmp_path / "marks").glob("*.start")]
-    assert len(starts) == len(set(starts)) == 6, sorted(starts)
+    code = ("import sys; from dimreturn import book; book.Page, book.setup, book.budget_table; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('papermill', 'jupyter_book', 'nbformat', "
+            "'jupyter_client') or m == 'dimreturn.book.driver'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
 
 
 def test_target_table_from_the_records_wide_columns():
@@ -171,15 +180,15 @@ def test_stage_leaves_out_missing_prose_pages_but_never_a_notebook(tmp_path):
     executed_dir.mkdir()
     for c in book.CHAPTERS:
         shutil.copy2(c.source, executed_dir / f"{c.name}.ipynb")
-    source, left_out = book.stage(BUDGET, executed_dir, tmp_path / "source")
-    expected = [f for f in book.toc_files() if not f.startswith("notebooks/")
+    source, left_out = driver.stage(BUDGET, executed_dir, tmp_path / "source")
+    expected = [f for f in driver.toc_files() if not f.startswith("notebooks/")
                 and not (book.root() / f"{f}.md").is_file()]
     assert left_out == expected
-    assert set(book.toc_files(source / "_toc.yml")) == set(book.toc_files()) - set(left_out)
+    assert set(driver.toc_files(source / "_toc.yml")) == set(driver.toc_files()) - set(left_out)
     assert "[smoke]" in (source / "_config.yml").read_text()
     (executed_dir / "discount.ipynb").unlink()
     with pytest.raises(FileNotFoundError, match="discount"):
-        book.stage(BUDGET, executed_dir, tmp_path / "again")
+        driver.stage(BUDGET, executed_dir, tmp_path / "again")
 
 
 # ----- the shared session state -------------------------------------------------------------------
@@ -218,8 +227,8 @@ def executed(shared: Path, name: str) -> Path:
         if error.exists():
             pytest.fail(f"notebook {name} failed earlier in this session:\n{error.read_text()}")
         try:
-            book.execute(chapter, BUDGET, shared / "results", out, figures=shared / "figures",
-                         failed_dir=shared / "failed")
+            driver.execute(chapter, BUDGET, shared / "results", out, figures=shared / "figures",
+                           failed_dir=shared / "failed")
         except Exception as exc:
             error.write_text(f"{type(exc).__name__}: {exc}")
             raise
@@ -231,7 +240,7 @@ def executed(shared: Path, name: str) -> Path:
 def test_notebook_executes_at_smoke(shared, name):
     chapter = book.CHAPTER_BY_NAME[name]
     path = executed(shared, name)
-    assert book.output_problems(path) == []
+    assert driver.output_problems(path) == []
     nb = nbformat.read(str(path), as_version=4)
     pngs = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
     assert len(pngs) >= len(chapter.figures)
@@ -272,14 +281,14 @@ def built(shared) -> Path:
         if not index.exists():
             for chapter in book.CHAPTERS:
                 executed(shared, chapter.name)
-            source, _ = book.stage(BUDGET, shared / "source" / "notebooks", shared / "source")
-            book.build(source)
+            source, _ = driver.stage(BUDGET, shared / "source" / "notebooks", shared / "source")
+            driver.build(source)
         return index.parent
 
 
 def _pages(html_dir: Path) -> dict[str, Path]:
     """TOC file -> its HTML page, for the pages the staged TOC kept."""
-    kept = book.toc_files(html_dir.parent.parent / "_toc.yml")
+    kept = driver.toc_files(html_dir.parent.parent / "_toc.yml")
     return {f: html_dir / f"{f}.html" for f in kept}
 
 

@@ -9,8 +9,10 @@ import time
 import pytest
 from tqdm import tqdm
 
-from dimreturn import book
+from dimreturn import cli as dimreturn_cli
 from dimreturn import sweep as sweep_module
+from dimreturn.book import driver
+from dimreturn.book.chapters import CHAPTER_BY_NAME
 from dimreturn.costs import Estimate
 from dimreturn.grids import GRIDS
 from dimreturn.plan import plan_deadline
@@ -184,7 +186,7 @@ def test_sweep_dry_run_lists_estimates_and_the_hours_of_what_is_missing(tmp_path
 
 
 def run_book(*argv):
-    return book.main(["--budget", "smoke", "--estimate-fn", "sweep_fakes:hours_estimate", *argv])
+    return dimreturn_cli.main(["book", "--budget", "smoke", "--estimate-fn", "sweep_fakes:hours_estimate", *argv])
 
 
 def test_book_dry_run_counts_shared_runs_once_and_sums_their_hours(tmp_path, capsys):
@@ -198,7 +200,7 @@ def test_book_dry_run_counts_shared_runs_once_and_sums_their_hours(tmp_path, cap
     # gradients is sac_main and ddpg_main: its SAC half is stored.
     assert lines["gradients"] == ("gradients: 12 runs, 6 stored, 6 missing: estimated 8.0 h at --jobs 2 "
                                   "(13.0 job-hours) for 4 of them; 2 without an estimate")
-    grids = book.grid_configs("smoke")
+    grids = driver.grid_configs("smoke")
     distinct = {c.key: c for configs in grids.values() for c in configs}
     assert len(distinct) < sum(map(len, grids.values()))  # grids share runs
     missing = [c for c in distinct.values() if c.key not in {s.key for s in SAC_SMOKE}]
@@ -234,7 +236,7 @@ def test_train_only_runs_the_whole_book_in_one_pool_within_the_deadline(tmp_path
         order.append(hours_estimate(config).total_s)
         return fake_result(config)
 
-    summary = book.train_only("smoke", tmp_path / "r2", [book.CHAPTER_BY_NAME[n] for n in ("diminishing_returns",
+    summary = driver.train_only("smoke", tmp_path / "r2", [CHAPTER_BY_NAME[n] for n in ("diminishing_returns",
                               "discrete")], jobs=1, run_fn=recording, estimate=hours_estimate,
                               deadline=time.time() + 100 * HOUR, progress=False, verbose=False)
     assert order == sorted(order, reverse=True) and order.count(4 * HOUR) == 7 and len(summary.done) == 10

@@ -4,7 +4,6 @@ The run function is :class:`sweep_fakes.FakeRun`, which leaves a marker file per
 end, so each test counts how often every config really ran.
 """
 
-import argparse
 import contextlib
 import functools
 import json
@@ -21,9 +20,10 @@ from pathlib import Path
 import pytest
 
 from dimreturn import sweep as sweep_module
+from dimreturn.cli import main as dimreturn_main
 from dimreturn.grids import GRIDS
 from dimreturn.store import CorruptRecordWarning, Store
-from dimreturn.sweep import ClusterOptions, add_sweep_parser, describe, sweep
+from dimreturn.sweep import ClusterOptions, describe, sweep
 
 from sweep_fakes import FakeRun, markers
 
@@ -194,6 +194,14 @@ def test_resume_after_sigkill_with_two_worker_processes(tmp_path):
     starts = counts(tmp_path / "markers", "start")
     assert all(starts[k] == started_before[k] for k in before)  # stored runs were not rerun
     assert all(starts[c.key] >= 1 for c in SMOKE_TWO)
+
+
+def test_two_sweeps_of_one_store_train_each_config_once(tmp_path):
+    # Each config is trained under its key's lock: the second sweep waits, then finds the record.
+    sweeps = [start_sweep(tmp_path, seconds=0.5, methods=TWO_METHODS) for _ in range(2)]
+    outputs = [s.communicate(timeout=300)[0] for s in sweeps]
+    assert [s.returncode for s in sweeps] == [0, 0], outputs
+    assert counts(tmp_path / "markers", "start") == {c.key: 1 for c in SMOKE_TWO}
 
 
 def session_processes(sid: int) -> list[int]:
@@ -420,10 +428,8 @@ def test_cache_directory_from_the_environment(tmp_path, monkeypatch):
 
 # ----- command line ----------------------------------------------------------------------------
 def cli(*argv):
-    parser = argparse.ArgumentParser(prog="dimreturn")
-    add_sweep_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["sweep", *argv])
-    return args.func(args)
+    """``dimreturn sweep ARGV``'s exit status."""
+    return dimreturn_main(["sweep", *argv])
 
 
 def test_cli_sweeps_resumes_and_lists(tmp_path, capsys):
@@ -463,9 +469,6 @@ def test_python_dash_m_entry_point(tmp_path):
 
 
 def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypatch, capsys):
-    from dimreturn import book
-    from dimreturn.cli import main as dimreturn_main
-
     def no_training(config, progress=False):
         raise AssertionError("trained although the store cannot be written")
 
@@ -478,15 +481,12 @@ def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypat
     assert "argument --out" in capsys.readouterr().err
     assert cli("sac_main", "--budget", "smoke", "--results", str(file)) == 2
     assert capsys.readouterr().err.startswith("dimreturn sweep: error: argument --results: ")
-    with pytest.raises(SystemExit) as exited:
-        book.main(["--budget", "smoke", "--train-only", "--results", str(file)])
-    assert exited.value.code == 2 and "argument --results" in capsys.readouterr().err
+    assert dimreturn_main(["book", "--budget", "smoke", "--train-only", "--results", str(file)]) == 2
+    assert capsys.readouterr().err.startswith("dimreturn book: error: argument --results: ")
     assert file.read_text() == "mine"
 
 
 def test_cli_rejects_a_negative_horizon_before_any_training(capsys):
-    from dimreturn.cli import main as dimreturn_main
-
     with pytest.raises(SystemExit) as exited:
         dimreturn_main(["run", "--env", "inverted_pendulum", "--horizon", "-1"])
     assert exited.value.code == 2 and "--horizon must be at least 0, got -1" in capsys.readouterr().err

@@ -1,14 +1,23 @@
-"""``dimreturn`` command line: ``run`` one config, ``sweep`` a named grid.
+"""``dimreturn`` command line: ``run`` one config, ``sweep`` a named grid, ``book`` the whole book.
 
-Every argument is validated (argparse choices, then :class:`~dimreturn.config.Config`) before
-anything is compiled; a bad one exits with status 2 and a message naming it.
+The one entry point: ``python -m dimreturn.sweep ARGS`` is ``dimreturn sweep ARGS`` and
+``python -m dimreturn.book ARGS`` (``make book``) is ``dimreturn book ARGS``. ``sweep`` and
+``book`` share their options for the results store, the executor and the plan
+(:func:`add_pool_options`).
+
+Every argument is validated (argparse choices, then :class:`~dimreturn.config.Config` and the
+grid) before anything is compiled, and the results store is checked writable before anything
+trains; a bad one exits with status 2 and one line naming the option.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
-from typing import Sequence
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 from dimreturn.config import AGENTS, BUDGET_NAMES, ENVS, EXPANSIONS, MODELS
 
@@ -26,6 +35,65 @@ def _nonneg_int(name: str):
     return parse
 
 
+def _writable(command: str, option: str, where: str | Path) -> bool:
+    """Whether the results store at ``where`` can hold records; if not, one line on stderr says
+    why, naming ``option`` (the command then exits 2, before any training)."""
+    from dimreturn.store import Store, StoreNotWritable
+
+    try:
+        Store(where).check_writable()
+    except StoreNotWritable as error:
+        print(f"dimreturn {command}: error: argument {option}: {error}", file=sys.stderr)
+        return False
+    return True
+
+
+def import_function(spec: str, option: str) -> Callable:
+    """The function ``MODULE:FUNCTION`` names (the hidden ``--run-fn``/``--estimate-fn`` options:
+    tests, other trainers and cost tables)."""
+    module, _, name = spec.partition(":")
+    if not module or not name:
+        raise ValueError(f"{option} {spec!r}: expected MODULE:FUNCTION")
+    return getattr(importlib.import_module(module), name)
+
+
+def add_budget_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--budget", choices=BUDGET_NAMES, default="quick", help="default: quick")
+
+
+def add_pool_options(p: argparse.ArgumentParser, jobs_default: int, jobs_help: str) -> None:
+    """What ``sweep`` and ``book`` share: ``--budget``, ``--results``, ``--executor`` (the one
+    list, :data:`dimreturn.sweep.EXECUTORS`), ``--jobs``, ``--hours``, ``--dry-run`` and the
+    hidden ``--run-fn``/``--estimate-fn``."""
+    from dimreturn.plan import parse_hours, parse_jobs
+    from dimreturn.sweep import EXECUTORS
+
+    add_budget_option(p)
+    p.add_argument("--results", default="results", help="results store directory (default: results)")
+    p.add_argument("--executor", choices=EXECUTORS, default="local", help="how missing runs are trained "
+                   "(default: local)")
+    p.add_argument("--jobs", type=parse_jobs, default=jobs_default, help=jobs_help)
+    p.add_argument("--hours", type=parse_hours, metavar="H",
+                   help="a deadline H hours from now: start only runs whose estimate ends by it, longest first; "
+                        "runs without an estimate are not started")
+    p.add_argument("--dry-run", action="store_true",
+                   help="list what is stored, what is missing and its estimated hours at --jobs; run nothing")
+    p.add_argument("--run-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other trainers
+    p.add_argument("--estimate-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other cost tables
+
+
+def planning(args: argparse.Namespace, parser: argparse.ArgumentParser, now: float) -> dict[str, Any]:
+    """``run_fn``, ``estimate`` and ``deadline`` (``--hours`` after ``now``, a ``time.time()``)
+    from the options of :func:`add_pool_options`; a bad ``MODULE:FUNCTION`` exits 2."""
+    try:
+        return dict(run_fn=import_function(args.run_fn, "--run-fn") if args.run_fn else None,
+                    estimate=import_function(args.estimate_fn, "--estimate-fn") if args.estimate_fn else None,
+                    deadline=None if args.hours is None else now + args.hours * 3600)
+    except ValueError as error:
+        parser.error(str(error))
+
+
+# ----- dimreturn run -----------------------------------------------------------------------------
 def add_run_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("run", help="train one config (all its seeds in one program) and store its record")
     p.add_argument("--env", required=True, choices=ENVS)
@@ -37,14 +105,17 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--particles", type=_nonneg_int("particles"), default=1)
     p.add_argument("--gamma", type=float, default=None, help="discount (default: the env's paper preset)")
     p.add_argument("--seeds", type=_nonneg_int("seeds"), default=None, help="default: the budget's")
-    p.add_argument("--budget", default="quick", choices=BUDGET_NAMES)
+    add_budget_option(p)
     p.add_argument("--out", default="results", help="results store: the record lands in OUT/<config key>/")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
-def run_main(args: argparse.Namespace) -> int:
+def run_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """Run ``dimreturn run``: 0 if the record is stored (now or before), 1 if the run failed,
+    2 for bad arguments."""
     from dimreturn.config import Config
+    from dimreturn.sweep import run_and_store
 
     try:
         model = args.model or ("oracle" if args.expansion in ("critic", "actor") else None)
@@ -54,15 +125,7 @@ def run_main(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"dimreturn run: error: {e}", file=sys.stderr)
         return 2
-    from pathlib import Path
-
-    from dimreturn.store import Store, StoreNotWritable
-    from dimreturn.sweep import run_and_store
-
-    try:
-        Store(args.out).check_writable()  # before any training
-    except StoreNotWritable as e:
-        print(f"dimreturn run: error: argument --out: {e}", file=sys.stderr)
+    if not _writable("run", "--out", args.out):
         return 2
 
     outcome = run_and_store(config, args.out, progress=not args.no_progress)
@@ -78,18 +141,123 @@ def run_main(args: argparse.Namespace) -> int:
     return 0 if outcome.status in ("done", "stored") else 1
 
 
+# ----- dimreturn sweep ---------------------------------------------------------------------------
+def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+    from dimreturn.grids import GRIDS
+    from dimreturn.sweep import ClusterOptions
+
+    p = subparsers.add_parser(
+        "sweep", help="run a named grid of the paper into the results store",
+        description="Run every config of a named grid at a budget that the results store lacks, longest "
+                    "estimate first. A killed sweep resumes when started again.")
+    p.add_argument("grid", choices=list(GRIDS), help="the figure's grid")
+    add_pool_options(p, 1, "runs at a time (local: >1 runs each in a subprocess; submitit-local: processes)")
+    p.add_argument("--envs", nargs="+", help="only these envs of the grid")
+    p.add_argument("--horizons", nargs="+", type=int, help="only these horizons of the grid")
+    p.add_argument("--methods", nargs="+", help="only these methods of the grid (e.g. ce-oracle retrace)")
+    p.add_argument("--gammas", nargs="+", type=float, help="only these discount factors of the grid")
+    p.add_argument("--seeds", type=int, help="seeds per run instead of the budget's")
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--jax-cache", metavar="DIR",
+                       help="persistent compilation cache (default: $DIMRETURN_JAX_CACHE or ~/.cache/dimreturn/jax)")
+    cache.add_argument("--no-jax-cache", action="store_true", help="compile everything afresh")
+    c = p.add_argument_group("cluster (slurm, submitit-local)")
+    c.add_argument("--partition")
+    c.add_argument("--gpus-per-task", type=int, default=ClusterOptions.gpus_per_task)
+    c.add_argument("--cpus-per-task", type=int, default=ClusterOptions.cpus_per_task)
+    c.add_argument("--mem-gb", type=float, default=ClusterOptions.mem_gb)
+    c.add_argument("--timeout-min", type=int, default=ClusterOptions.timeout_min)
+    c.add_argument("--array-parallelism", type=int, default=ClusterOptions.array_parallelism)
+    c.add_argument("--no-wait", action="store_true", help="return once the job array is submitted")
+    return p
+
+
+def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """Run ``dimreturn sweep``; 0 if no run failed, 1 if some failed, 2 for bad arguments, 130
+    when interrupted (143 for SIGTERM)."""
+    from dimreturn.sweep import ClusterOptions, dry_run, sweep
+
+    overrides = dict(envs=args.envs, horizons=args.horizons, methods=args.methods, gammas=args.gammas,
+                     seeds=args.seeds)
+    now = time.time()
+    plan = planning(args, parser, now)
+    if not args.dry_run and not _writable("sweep", "--results", args.results):
+        return 2
+    try:
+        if args.dry_run:
+            print(dry_run(args.grid, args.budget, args.results, jobs=args.jobs, deadline=plan["deadline"],
+                          estimate=plan["estimate"], now=now, **overrides))
+            return 0
+        cluster = ClusterOptions(partition=args.partition, gpus_per_task=args.gpus_per_task,
+                                 cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
+                                 timeout_min=args.timeout_min, array_parallelism=args.array_parallelism)
+        summary = sweep(args.grid, args.budget, executor=args.executor, results=args.results, jobs=args.jobs,
+                        compilation_cache=False if args.no_jax_cache else args.jax_cache,
+                        cluster=cluster, wait=not args.no_wait, **plan, **overrides)
+    except ValueError as error:
+        print(f"dimreturn sweep: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dimreturn sweep: interrupted; what finished is stored, the same sweep resumes", file=sys.stderr)
+        return 130
+    return 0 if summary.ok else 1
+
+
+# ----- dimreturn book ----------------------------------------------------------------------------
+def add_book_parser(subparsers) -> argparse.ArgumentParser:
+    from dimreturn.book.chapters import CHAPTERS
+
+    p = subparsers.add_parser(
+        "book", help="execute every notebook at a budget and render the book (python -m dimreturn.book)",
+        description="Execute every notebook of the book with papermill at a budget, training what the results "
+                    "store lacks, then render it with Jupyter Book into _build/html.")
+    add_pool_options(p, 2, "runs at a time for missing records, each in its own process (default 2: "
+                           "stepping a simulator uses about one core)")
+    p.add_argument("--train-only", action="store_true",
+                   help="train every missing run of the book (of --only's notebooks) in one pool of --jobs "
+                        "slots, longest first, and stop: no notebook is executed")
+    p.add_argument("--only", nargs="+", metavar="NOTEBOOK", choices=[c.name for c in CHAPTERS],
+                   help="execute only these notebooks (the others must have executed copies already)")
+    p.add_argument("--no-build", action="store_true", help="execute the notebooks, do not render")
+    p.add_argument("--log-output", action="store_true", help="stream the notebooks' outputs here")
+    return p
+
+
+def book_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """Run ``dimreturn book`` (:func:`dimreturn.book.driver.make_book`): 0 on success, 1 if a
+    run, a notebook or the build failed, 2 for bad arguments, 130 when interrupted."""
+    from dimreturn.book.chapters import CHAPTERS, resolve
+    from dimreturn.book.driver import make_book
+
+    if args.hours is not None and not (args.train_only or args.dry_run):
+        parser.error("argument --hours: allowed only with --train-only or --dry-run (the notebooks train "
+                     "without a deadline)")
+    if args.run_fn and not args.train_only:
+        parser.error("argument --run-fn: allowed only with --train-only (the notebooks train with dimreturn.train.run)")
+    now = time.time()
+    plan = planning(args, parser, now)
+    results = resolve(args.results)
+    if not args.dry_run and not _writable("book", "--results", results):  # before any notebook trains
+        return 2
+    mode = ("dry-run" if args.dry_run else "train-only" if args.train_only else
+            "no-build" if args.no_build else "build")
+    chapters = [c for c in CHAPTERS if not args.only or c.name in args.only]
+    return make_book(args.budget, results, chapters, mode=mode, executor=args.executor, jobs=args.jobs,
+                     log_output=args.log_output, now=now, **plan)
+
+
+#: Each command: (mount its parser on the subparsers, run it with the parsed arguments and its parser).
+COMMANDS = {"run": (add_run_parser, run_main), "sweep": (add_sweep_parser, sweep_main),
+            "book": (add_book_parser, book_main)}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dimreturn", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    add_run_parser(sub)
-    from dimreturn.sweep import add_sweep_parser, sweep_main
-
-    add_sweep_parser(sub)
+    parsers = {name: mount(sub) for name, (mount, _) in COMMANDS.items()}
     args = parser.parse_args(argv)
-    if args.command == "run":
-        return run_main(args)
-    return sweep_main(args)
+    return COMMANDS[args.command][1](args, parsers[args.command])
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

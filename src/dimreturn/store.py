@@ -17,12 +17,16 @@ A record is written whole into ``.tmp`` (every file and the directory fsynced) a
 into place, so a reader, a killed sweep or a second writer never sees half a record. A record
 that does not validate (its key does not match its config, an old schema, a file missing or
 unreadable, curves that make no sense) is reported, moved aside and treated as missing, so the
-sweep runs it again.
+sweep runs it again. Processes of one machine that need the same config train and store it
+under its key's lock (:meth:`Store.lock`), so it is trained and written once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import fcntl
+import hashlib
 import json
 import os
 import re
@@ -33,7 +37,7 @@ import traceback
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, NamedTuple
+from typing import Any, Iterable, Iterator, Mapping, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -192,6 +196,23 @@ class Store:
         return Loaded(curves[[*ID_COLUMNS, "seed", "step", *metrics]], missing)
 
     # ----- writing -------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self, config: Config) -> Iterator[None]:
+        """An exclusive lock on ``config``'s key in this store, across the processes of this
+        machine: held while the run is trained and stored (:func:`dimreturn.sweep.run_and_store`),
+        so that a second process needing the same config -- notebooks executed side by side, two
+        sweeps of one store -- waits, then finds the record. The lock files live in the temporary
+        directory, not in the store, which may be committed."""
+        store_id = hashlib.sha256(str(self.root.resolve()).encode()).hexdigest()[:16]
+        folder = Path(tempfile.gettempdir()) / "dimreturn-locks" / store_id
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(folder / f"{config.key}.lock", "w") as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
     def check_writable(self) -> None:
         """Raise :class:`StoreNotWritable` unless records can be written under the root (created
         if missing), so that a bad location fails before any training; then remove the staging

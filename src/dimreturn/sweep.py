@@ -17,8 +17,9 @@
     by its earlier attempt and stops.
 
 Every executor runs :func:`run_and_store` per config: a failing run is caught, its traceback
-written to the store's ``failures/``, and the others go on. Records are written atomically,
-so a killed sweep resumes where it stopped when started again. JAX's persistent compilation
+written to the store's ``failures/``, and the others go on. A config is trained under its key's
+lock and written once, atomically, so two processes sharing a store never train it twice and a
+killed sweep resumes where it stopped when started again. JAX's persistent compilation
 cache is on by default (:mod:`dimreturn.compile_cache`).
 
 Runs start longest estimate first (:mod:`dimreturn.plan`, estimates from :mod:`dimreturn.costs`),
@@ -27,14 +28,14 @@ next run at the real clock whenever a slot frees; ``submitit-local`` and ``slurm
 runs up front from the simulated schedule (for SLURM with ``array_parallelism`` tasks at a time
 from now: queue waits are not modelled). The progress bar counts estimated seconds, so its
 ETA means something. SIGINT or SIGTERM stops the worker processes before the sweep exits.
+
+Its command line is ``dimreturn sweep`` (:mod:`dimreturn.cli`; ``python -m dimreturn.sweep``).
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import functools
-import importlib
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -52,11 +53,11 @@ from tqdm.auto import tqdm
 
 from dimreturn import provenance
 from dimreturn.compile_cache import enable_compilation_cache
-from dimreturn.config import BUDGET_NAMES, Config
-from dimreturn.grids import GRIDS, Grid, get_grid
-from dimreturn.plan import Estimator, Plan, Queue, default_estimate, hours, parse_hours, parse_jobs, plan_deadline
+from dimreturn.config import Config
+from dimreturn.grids import Grid, get_grid
+from dimreturn.plan import Estimator, Plan, Queue, default_estimate, hours, plan_deadline
 from dimreturn.records import RunResult
-from dimreturn.store import Quarantined, Store, StoreNotWritable
+from dimreturn.store import Quarantined, Store
 
 EXECUTORS = ("local", "submitit-local", "slurm")
 #: ``run_fn(config, progress=bool) -> RunResult``: what a sweep calls to train one config.
@@ -120,24 +121,28 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
                   compilation_cache: str | Path | None | bool = None, progress: bool = False) -> Outcome:
     """Train one config and store its record; the unit of work of every executor.
 
-    Does nothing if a valid record is stored already (a requeued task, a second sweep).
-    Exceptions of the run are caught and logged in the store: one bad config stops nothing.
-    Once the record is stored, the run's checkpoint (:mod:`dimreturn.checkpoint`) is removed.
-    ``compilation_cache``: a directory, None for the default one, False for none.
+    Runs under the key's lock (:meth:`~dimreturn.store.Store.lock`) and does nothing if a
+    valid record is stored already (a requeued task, a second sweep, another process that held
+    the lock first): each config is trained and written once. Exceptions of the run are caught
+    and logged in the store: one bad config stops nothing. Once the record is stored, the run's
+    checkpoint (:mod:`dimreturn.checkpoint`) is removed. ``compilation_cache``: a directory,
+    None for the default one, False for none.
     """
     from dimreturn import checkpoint
 
     store = Store(results)
-    if store.has(config):
-        return Outcome(config.key, describe(config), "stored")
     try:
-        if compilation_cache is not False:
-            enable_compilation_cache(None if compilation_cache in (None, True) else compilation_cache)
-        load_before = os.getloadavg()[0]  # the cost report tells runs made on a crowded machine
-        result = (run_fn or train_run)(config, progress=progress)
-        if result.config.key != config.key:
-            raise ValueError(f"the run function returned a result for config {result.config.key}, not {config.key}")
-        store.save(result, {**provenance.collect(), "load_before": load_before})
+        with store.lock(config):
+            if store.has(config):
+                return Outcome(config.key, describe(config), "stored")
+            if compilation_cache is not False:
+                enable_compilation_cache(None if compilation_cache in (None, True) else compilation_cache)
+            load_before = os.getloadavg()[0]  # the cost report tells runs made on a crowded machine
+            result = (run_fn or train_run)(config, progress=progress)
+            if result.config.key != config.key:
+                raise ValueError(f"the run function returned a result for config {result.config.key}, "
+                                 f"not {config.key}")
+            store.save(result, {**provenance.collect(), "load_before": load_before})
         checkpoint.remove(config)
     except Exception as error:
         return _failed(store, config, error)
@@ -549,106 +554,7 @@ def dry_run(grid: str | Grid, budget: str, results: str | Path, *, jobs: int = 1
     return "\n".join(lines)
 
 
-# ----- command line ----------------------------------------------------------------------------
-def import_function(spec: str, option: str) -> Callable:
-    """The function ``MODULE:FUNCTION`` names (the hidden ``--run-fn``/``--estimate-fn`` options:
-    tests, other trainers and cost tables)."""
-    module, _, name = spec.partition(":")
-    if not module or not name:
-        raise ValueError(f"{option} {spec!r}: expected MODULE:FUNCTION")
-    return getattr(importlib.import_module(module), name)
+if __name__ == "__main__":  # python -m dimreturn.sweep ARGS: dimreturn sweep ARGS
+    from dimreturn.cli import main
 
-
-def add_plan_options(p: argparse.ArgumentParser, jobs_default: int, jobs_help: str) -> None:
-    """``--jobs``, ``--hours``, ``--dry-run`` and the hidden ``--run-fn``/``--estimate-fn``: the
-    options ``dimreturn sweep`` and ``python -m dimreturn.book`` share."""
-    p.add_argument("--jobs", type=parse_jobs, default=jobs_default, help=jobs_help)
-    p.add_argument("--hours", type=parse_hours, metavar="H",
-                   help="a deadline H hours from now: start only runs whose estimate ends by it, longest first; "
-                        "runs without an estimate are not started")
-    p.add_argument("--dry-run", action="store_true",
-                   help="list what is stored, what is missing and its estimated hours at --jobs; run nothing")
-    p.add_argument("--run-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other trainers
-    p.add_argument("--estimate-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other cost tables
-
-
-def plan_arguments(args: argparse.Namespace, now: float) -> dict[str, Any]:
-    """``run_fn``, ``estimate`` and ``deadline`` (``--hours`` after ``now``, a ``time.time()``)
-    from the options of :func:`add_plan_options`."""
-    return dict(run_fn=import_function(args.run_fn, "--run-fn") if args.run_fn else None,
-                estimate=import_function(args.estimate_fn, "--estimate-fn") if args.estimate_fn else None,
-                deadline=None if args.hours is None else now + args.hours * 3600)
-
-
-def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
-    """Mount ``sweep`` on a CLI's subparsers (``dimreturn sweep GRID --budget B ...``)."""
-    p = subparsers.add_parser(
-        "sweep", help="run a named grid of the paper into the results store",
-        description="Run every config of a named grid at a budget that the results store lacks, longest "
-                    "estimate first. A killed sweep resumes when started again.")
-    p.add_argument("grid", choices=list(GRIDS), help="the figure's grid")
-    p.add_argument("--budget", choices=BUDGET_NAMES, default="quick", help="default: quick")
-    p.add_argument("--executor", choices=EXECUTORS, default="local", help="default: local")
-    p.add_argument("--results", default="results", help="results store directory (default: results)")
-    add_plan_options(p, 1, "runs at a time (local: >1 runs each in a subprocess; submitit-local: processes)")
-    p.add_argument("--envs", nargs="+", help="only these envs of the grid")
-    p.add_argument("--horizons", nargs="+", type=int, help="only these horizons of the grid")
-    p.add_argument("--methods", nargs="+", help="only these methods of the grid (e.g. ce-oracle retrace)")
-    p.add_argument("--gammas", nargs="+", type=float, help="only these discount factors of the grid")
-    p.add_argument("--seeds", type=int, help="seeds per run instead of the budget's")
-    cache = p.add_mutually_exclusive_group()
-    cache.add_argument("--jax-cache", metavar="DIR",
-                       help="persistent compilation cache (default: $DIMRETURN_JAX_CACHE or ~/.cache/dimreturn/jax)")
-    cache.add_argument("--no-jax-cache", action="store_true", help="compile everything afresh")
-    c = p.add_argument_group("cluster (slurm, submitit-local)")
-    c.add_argument("--partition")
-    c.add_argument("--gpus-per-task", type=int, default=ClusterOptions.gpus_per_task)
-    c.add_argument("--cpus-per-task", type=int, default=ClusterOptions.cpus_per_task)
-    c.add_argument("--mem-gb", type=float, default=ClusterOptions.mem_gb)
-    c.add_argument("--timeout-min", type=int, default=ClusterOptions.timeout_min)
-    c.add_argument("--array-parallelism", type=int, default=ClusterOptions.array_parallelism)
-    c.add_argument("--no-wait", action="store_true", help="return once the job array is submitted")
-    p.set_defaults(func=sweep_main)
-    return p
-
-
-def sweep_main(args: argparse.Namespace) -> int:
-    """Run ``dimreturn sweep``; 0 if no run failed, 1 if some failed, 2 for bad arguments, 130
-    when interrupted (143 for SIGTERM)."""
-    overrides = dict(envs=args.envs, horizons=args.horizons, methods=args.methods, gammas=args.gammas,
-                     seeds=args.seeds)
-    now = time.time()
-    try:
-        planning = plan_arguments(args, now)
-        if args.dry_run:
-            print(dry_run(args.grid, args.budget, args.results, jobs=args.jobs, deadline=planning["deadline"],
-                          estimate=planning["estimate"], now=now, **overrides))
-            return 0
-        cluster = ClusterOptions(partition=args.partition, gpus_per_task=args.gpus_per_task,
-                                 cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
-                                 timeout_min=args.timeout_min, array_parallelism=args.array_parallelism)
-        summary = sweep(args.grid, args.budget, executor=args.executor, results=args.results, jobs=args.jobs,
-                        compilation_cache=False if args.no_jax_cache else args.jax_cache,
-                        cluster=cluster, wait=not args.no_wait, **planning, **overrides)
-    except StoreNotWritable as error:
-        print(f"dimreturn sweep: error: argument --results: {error}", file=sys.stderr)
-        return 2
-    except ValueError as error:
-        print(f"dimreturn sweep: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("dimreturn sweep: interrupted; what finished is stored, the same sweep resumes", file=sys.stderr)
-        return 130
-    return 0 if summary.ok else 1
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dimreturn.sweep GRID ...``: the sweep command without the rest of the CLI."""
-    parser = argparse.ArgumentParser(prog="python -m dimreturn.sweep")
-    add_sweep_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(["sweep", *sys.argv[1:]]))
