@@ -79,6 +79,8 @@ def test_gradients_that_grow_or_shrink_with_the_horizon():
     shrinking = curves.assign(actor_grad_std=curves["actor_grad_std"] / np.exp(curves["horizon"] / 2.0))
     assert findings.gradients_grow(shrinking, "sac-ae-oracle", reps=500).verdict == FAILS
     assert findings.gradients_grow(curves.iloc[:0], "sac-ae-oracle").verdict == UNMEASURED
+    short = findings.gradients_grow(curves[curves["horizon"] <= 1], "sac-ae-oracle", reps=500)
+    assert short.verdict == UNSETTLED and "shorter than the H = 3" in short.evidence
 
 
 def saturation(verdicts, all_verdict=None):
@@ -123,3 +125,48 @@ def test_one_claim_over_several_runs_combines_their_verdicts():
     assert findings.all_of("c", {"x": Finding("c", UNMEASURED, "none")}).verdict == UNMEASURED
     text = findings.summary({"F1": held})
     assert text.startswith("- **F1.** **The paper:** c **This run:** holds.")
+
+
+def test_each_pages_findings_on_synthetic_runs():
+    # the pages' calls, end to end, on tables of the real shape: every finding gets a verdict,
+    # and the ones whose runs are absent say "not measured"
+    sac = syn.learning_curves(envs=("inverted_pendulum",), horizons=(0, 1, 5), seeds=3, num_evals=6, diverge=False)
+    sat = beyond.saturating_horizon(sac, ag_methods(sac, "sac"), reps=200)
+    timing = pd.DataFrame([dict(env="inverted_pendulum", method=m, horizon=h, run_s=s, seeds=3, total_steps=1000,
+                                key=f"{m}{h}") for m, s in (("sac-retrace", 30.0), ("sac-ce-ensemble", 300.0))
+                           for h in (1, 5)])
+    page = findings.continuous(sac, sat, "sac", timing, reps=200)
+    assert set(page) == {"Horizon, CE (oracle)", "Horizon, CE (NN)", "Horizon, Retrace", "Horizon, AE",
+                         "Model accuracy, CE", "Model accuracy, AE", "Retrace against CE (NN)"}
+    assert all(f.verdict in findings.VERDICTS for f in page.values())
+    assert "×10 at H = 1" in page["Retrace against CE (NN)"].evidence
+    only_ce = sac[sac["method"].isin(["sac", "sac-ce-oracle"])]
+    page = findings.continuous(only_ce, beyond.saturating_horizon(only_ce, ["sac-ce-oracle"], reps=200), "sac")
+    assert page["Model accuracy, CE"].verdict == page["Retrace against CE (NN)"].verdict == UNMEASURED
+    assert page["Horizon, CE (oracle)"].verdict != UNMEASURED
+
+    grads = findings.gradients(sac, sac.iloc[:0])
+    assert grads["Actor gradients, SAC-AE"].verdict != UNMEASURED
+    assert grads["Actor gradients, DDPG-AE"].verdict == UNMEASURED
+
+    gam = syn.learning_curves(envs=("inverted_pendulum",), methods=("sac-ce-oracle",), horizons=(0, 1, 5), seeds=3,
+                              num_evals=6, gammas=(0.9, 0.99), diverge=False)
+    disc = findings.discount(gam, ["sac-ce-oracle", "sac-retrace"], reps=200)
+    assert "γ = 0.9" in disc["Discount, CE (oracle)"].evidence and "γ = 0.99" in disc["Discount, CE (oracle)"].evidence
+    assert disc["Discount, Retrace"].verdict == UNMEASURED
+
+
+def ag_methods(table, agent):
+    from dimreturn.analysis import aggregate as ag
+
+    return ag.present_methods(table, agent)
+
+
+def test_particles_against_one_particle():
+    def final(*rows):
+        return pd.DataFrame([dict(method="sac-ce-oracle", horizon=h, estimate=e, lo=lo, hi=hi) for h, e, lo, hi in rows])
+    one = final((0, 1.0, 0.9, 1.1), (1, 1.1, 1.0, 1.2))
+    assert findings.particles_same_return(one, final((1, 1.12, 1.0, 1.25))).verdict == HOLDS
+    assert findings.particles_same_return(one, final((1, 1.6, 1.4, 1.8))).verdict == FAILS
+    assert findings.particles_same_return(one, final((1, 1.3, 1.15, 1.5))).verdict == UNSETTLED
+    assert findings.particles_same_return(one, final()).verdict == UNMEASURED

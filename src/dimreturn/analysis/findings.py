@@ -30,6 +30,8 @@ HOLDS, FAILS, UNSETTLED, UNMEASURED = "holds", "does not hold", "not settled", "
 VERDICTS = (HOLDS, FAILS, UNSETTLED, UNMEASURED)
 #: What "only marginally" and "matches" allow, in normalized return (the baseline's best IQM is 1).
 MARGIN = 0.1
+#: The shortest horizon at which the paper sees actor-expansion gradients grow (HalfCheetah, oracle).
+LONG_HORIZON = 3
 #: The saturating-horizon table's verdicts (:func:`dimreturn.analysis.beyond.saturating_horizon`).
 _FROM_SATURATION = {"agrees": HOLDS, "disagrees": FAILS, "cannot tell": UNSETTLED}
 
@@ -87,7 +89,7 @@ def stops_with_horizon(saturation: pd.DataFrame, method: str, claim: str) -> Fin
     parts = []
     for r in rows.itertuples():
         place = "over all envs" if r.env == "all" else env_label(r.env)
-        parts.append(f"{place}: saturating H = {r.saturating} of H = {r.horizons}, best H = {r.best} "
+        parts.append(f"{place}: saturating H = {r.saturating} of H = {r.horizons}, best H = {r.best} at "
                      f"{_ci(r.best_estimate, r.best_lo, r.best_hi)}" + (", longest H below the best's CI"
                                                                           if r.degrades else ""))
     return Finding(claim, verdict, f"{label} — " + "; ".join(parts) + ".")
@@ -175,14 +177,15 @@ def target_variance_grows(targets: pd.DataFrame, *, reps: int = 2000, seed: int 
     return Finding(claim, _combine(verdicts), "; ".join(parts) + ".")
 
 
-def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, reps: int = 2000,
-                   seed: int = 0) -> Finding:
+def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, claim: str | None = None,
+                   reps: int = 2000, seed: int = 0) -> Finding:
     """F5: actor-expansion gradients' standard deviation grows with H (fig:expansion_selected_grads).
     Per env: each seed's peak over training of the ``kind`` gradient std; the IQM over seeds at
     the longest H over that at H = 0, with a bootstrap CI resampling seeds of each H independently;
-    ``holds`` when the CI lies above 1."""
-    claim = (f"the {kind} gradients' standard deviation grows with the horizon for "
-             f"{method_label(method, agent=False)} and explodes for long ones (section 5, fig:expansion_selected_grads).")
+    ``holds`` when the CI lies above 1. A grid whose longest H is below :data:`LONG_HORIZON` is
+    ``not settled`` whatever the ratio: the paper sees the growth from H = 3 on."""
+    claim = claim or (f"the {kind} gradients' standard deviation grows with the horizon for "
+                      f"{method_label(method, agent=False)} (section 5, fig:expansion_selected_grads).")
     col = f"{kind}_grad_std"
     fam = ag.with_baseline(curves, [method]) if len(curves) else curves
     if fam.empty or col not in fam or fam.loc[fam["horizon"] > 0, col].notna().sum() == 0:
@@ -196,9 +199,10 @@ def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, re
         h0, h1 = hs[0], hs[-1]
         point, lo, hi = _ratio_ci(peaks.loc[h1].to_numpy(float), peaks.loc[h0].to_numpy(float),
                                   lambda x: ag.iqm(x, axis=None), reps=reps, seed=seed, paired=False)
-        verdicts.append(_grows(point, lo, hi))
+        verdicts.append(_grows(point, lo, hi) if h1 >= LONG_HORIZON else UNSETTLED)
         parts.append(f"{env_label(env)}: peak {kind}-gradient std at H = {h1} over H = {h0} "
-                     f"(IQM over seeds) ×{_ci(point, lo, hi)}")
+                     f"(IQM over seeds) ×{_ci(point, lo, hi)}"
+                     + (f" (H = {h1} is shorter than the H = {LONG_HORIZON} the claim needs)" if h1 < LONG_HORIZON else ""))
     if not parts:
         return Finding(claim, UNMEASURED, f"{method_label(method)} ran at one horizon only.")
     return Finding(claim, _combine(verdicts), "; ".join(parts) + ".")
@@ -210,7 +214,7 @@ def all_of(claim: str, findings: Mapping[str, Finding]) -> Finding:
     each part's evidence under its name."""
     present = {k: f for k, f in findings.items() if f.verdict != UNMEASURED}
     if not present:
-        return Finding(claim, UNMEASURED, " ".join(f.evidence for f in findings.values()))
+        return Finding(claim, UNMEASURED, " ".join(dict.fromkeys(f.evidence for f in findings.values())))
     evidence = " ".join(f"*{name}* ({f.verdict}): {f.evidence}" for name, f in present.items())
     return Finding(claim, _combine(f.verdict for f in present.values()), evidence)
 
@@ -218,3 +222,129 @@ def all_of(claim: str, findings: Mapping[str, Finding]) -> Finding:
 def summary(findings: Mapping[str, Finding]) -> str:
     """A Markdown list of the findings, one bullet each."""
     return "\n".join(f"- **{name}.** {f.markdown()}" for name, f in findings.items())
+
+
+# ----- the findings of each page ------------------------------------------------------------------
+#: The paper's claims, in its words where it has them (section 3 unless said otherwise).
+CLAIMS = {
+    "ce": "critic expansion gains a little from longer horizons and stops by about H = 5, even with the "
+          "oracle (diminishing return of rollout horizon; fig:aggregated_final_performance).",
+    "retrace": "Retrace, like critic expansion, stops gaining by about H = 5.",
+    "ae": "actor expansion gains nothing beyond short horizons and degrades for long ones, with the oracle too.",
+    "dqn": "DQN does not benefit from value expansion, even with oracle dynamics (fig:discrete_aggregated).",
+    "ddpg": "DDPG, whose deterministic policy and simulator add no target variance, shows the same diminishing "
+            "return of horizon (Q3, fig:ddpg_aggregated).",
+    "discount": "the diminishing return appears whatever the discount factor (Q6, fig:different_discount).",
+    "ae_gradients": "under actor expansion the actor gradients' standard deviation grows with the horizon and "
+                    "explodes for long ones (section 5, fig:expansion_selected_grads).",
+}
+
+
+def _seconds(timing: pd.DataFrame | None, fast: str, slow: str) -> dict[int, tuple[float, float]]:
+    """H -> (``fast``, ``slow``) mean measured seconds per seed-transition over the envs both ran."""
+    if timing is None or timing.empty:
+        return {}
+    from dimreturn.analysis.beyond import seconds_per_transition
+
+    t = timing.assign(spt=seconds_per_transition(timing)).groupby(["method", "horizon", "env"])["spt"].mean()
+    out = {}
+    for h in sorted({h for m, h, _ in t.index if m == fast and h > 0}):
+        envs = [e for m, hh, e in t.index if m == fast and hh == h and (slow, h, e) in t.index]
+        if envs:
+            out[h] = (float(np.mean([t[(fast, h, e)] for e in envs])), float(np.mean([t[(slow, h, e)] for e in envs])))
+    return out
+
+
+def continuous(table: pd.DataFrame, saturation: pd.DataFrame, agent: str = "sac",
+               timing: pd.DataFrame | None = None, *, reps: int = 2000) -> dict[str, Finding]:
+    """The findings of section 3 for ``agent`` (SAC or DDPG), from its learning-curve table and
+    its saturating-horizon table: each method's horizon claim, oracle against ensemble for CE
+    and AE (F2) and Retrace against CE (NN) with the measured cost (F3)."""
+    present = set(ag.present_methods(table, agent)) if len(table) else set()
+    out = {
+        "Horizon, CE (oracle)": stops_with_horizon(saturation, f"{agent}-ce-oracle", CLAIMS["ce"]),
+        "Horizon, CE (NN)": stops_with_horizon(saturation, f"{agent}-ce-ensemble", CLAIMS["ce"]),
+        "Horizon, Retrace": stops_with_horizon(saturation, f"{agent}-retrace", CLAIMS["retrace"]),
+        "Horizon, AE": all_of(CLAIMS["ae"], {
+            method_label(m): stops_with_horizon(saturation, m, CLAIMS["ae"])
+            for m in (f"{agent}-ae-oracle", f"{agent}-ae-ensemble")}),
+    }
+    for kind in ("ce", "ae"):
+        oracle, nn = f"{agent}-{kind}-oracle", f"{agent}-{kind}-ensemble"
+        gap = (ag.final_performance_gap(table, oracle, nn, reps=reps) if {oracle, nn} <= present
+               else pd.DataFrame(columns=["horizon", "estimate", "lo", "hi"]))
+        out[f"Model accuracy, {kind.upper()}"] = model_accuracy(gap, kind.upper())
+    retrace, nn = f"{agent}-retrace", f"{agent}-ce-ensemble"
+    gap = (ag.final_performance_gap(table, retrace, nn, reps=reps) if {retrace, nn} <= present
+           else pd.DataFrame(columns=["horizon", "estimate", "lo", "hi"]))
+    out["Retrace against CE (NN)"] = retrace_matches_model(gap, _seconds(timing, retrace, nn))
+    return out
+
+
+def discrete(saturation: pd.DataFrame) -> dict[str, Finding]:
+    """fig:discrete_aggregated: neither DQN-CE (oracle) nor DQN-Retrace gains from longer horizons."""
+    return {"DQN and the horizon": all_of(CLAIMS["dqn"], {
+        method_label(m): stops_with_horizon(saturation, m, CLAIMS["dqn"]) for m in ("dqn-ce-oracle", "dqn-retrace")})}
+
+
+def discount(table: pd.DataFrame, methods, *, reps: int = 2000) -> dict[str, Finding]:
+    """Q6: for each method, the horizon claim checked at every discount factor, each normalized by
+    its own H = 0 run."""
+    from dimreturn.analysis.beyond import saturating_horizon
+
+    out = {}
+    for method in methods:
+        kind = "retrace" if method.endswith("retrace") else "ce"
+        per_gamma = {}
+        for gamma in sorted(table["gamma"].dropna().unique()):
+            sub = table[np.isclose(table["gamma"].astype(float), gamma)]
+            sat = saturating_horizon(sub, [method], reps=reps) if method in set(sub["method"]) else sub.iloc[:0]
+            per_gamma[f"γ = {gamma:g}"] = stops_with_horizon(sat if len(sat) else
+                                                             pd.DataFrame(columns=["method"]), method, CLAIMS[kind])
+        out[f"Discount, {method_label(method, agent=False)}"] = all_of(CLAIMS["discount"], per_gamma)
+    return out
+
+
+def particles_same_return(single: pd.DataFrame, several: pd.DataFrame, margin: float = MARGIN) -> Finding:
+    """Q3, second half: averaging the target over several particles changes the return only
+    little (fig:sac_particles). ``single`` and ``several`` are
+    :func:`~dimreturn.analysis.aggregate.final_performance` tables (method, horizon, estimate,
+    lo, hi) of the one-particle runs and of the particle runs; at each (method, H > 0) both have:
+    ``does not hold`` where the CIs are disjoint and the estimates differ by more than ``margin``,
+    ``holds`` where the CIs overlap and the estimates differ by at most ``margin``, else ``not settled``."""
+    claim = ("averaging each target over particles reduces its variance but shows no qualitative difference "
+             "in return (Q3, fig:sac_particles).")
+    both = (single[single["horizon"] > 0].merge(several[several["horizon"] > 0], on=["method", "horizon"],
+                                                  suffixes=("_1", "_p"))
+            if len(single) and len(several) else pd.DataFrame())
+    if both.empty:
+        return Finding(claim, UNMEASURED, "No particle run in this build has a one-particle counterpart.")
+    verdicts, parts = [], []
+    for r in both.itertuples():
+        diff = r.estimate_p - r.estimate_1
+        disjoint = r.lo_p > r.hi_1 or r.hi_p < r.lo_1
+        verdicts.append(FAILS if disjoint and abs(diff) > margin else
+                        HOLDS if not disjoint and abs(diff) <= margin else UNSETTLED)
+        parts.append(f"{method_label(r.method, agent=False)} H = {int(r.horizon)}: {_ci(r.estimate_p, r.lo_p, r.hi_p)} "
+                     f"with particles against {_ci(r.estimate_1, r.lo_1, r.hi_1)} with one")
+    verdict = FAILS if FAILS in verdicts else HOLDS if all(v == HOLDS for v in verdicts) else UNSETTLED
+    return Finding(claim, verdict, f"Final performance, margin {_num(margin)}: " + "; ".join(parts) + ".")
+
+
+def ddpg_and_particles(ddpg_saturation: pd.DataFrame, single: pd.DataFrame, several: pd.DataFrame
+                       ) -> dict[str, Finding]:
+    """Q3: target variance is not the cause -- DDPG (no target variance from its policy) shows the
+    same diminishing return, and particles change the return little."""
+    return {"DDPG and the horizon": stops_with_horizon(ddpg_saturation, "ddpg-ce-oracle", CLAIMS["ddpg"]),
+            "Particles": particles_same_return(single, several)}
+
+
+def gradients(sac: pd.DataFrame, ddpg: pd.DataFrame, *, reps: int = 2000) -> dict[str, Finding]:
+    """Section 5: the actor gradients' std grows with H under actor expansion, for SAC and DDPG."""
+    out = {}
+    for agent, table in (("sac", sac), ("ddpg", ddpg)):
+        methods = (f"{agent}-ae-oracle", f"{agent}-ae-ensemble")
+        per = {method_label(m): gradients_grow(table, m, "actor", claim=CLAIMS["ae_gradients"], reps=reps)
+               for m in methods}
+        out[f"Actor gradients, {agent.upper()}-AE"] = all_of(CLAIMS["ae_gradients"], per)
+    return out
