@@ -196,3 +196,42 @@ def test_run_and_store_removes_the_checkpoint_once_the_record_is_stored(tmp_path
     assert failed.status == "failed" and (where / checkpoint.FILE).exists()  # kept for the rerun
     done = run_and_store(SAC, tmp_path / "results", run_fn=run_fn, compilation_cache=False)
     assert done.status == "done" and not where.exists()
+
+
+def test_a_checkpoints_progress_shortens_the_runs_estimate(tmp_path, monkeypatch):
+    from dimreturn import costs, plan
+
+    monkeypatch.setenv(checkpoint.ROOT_ENV, str(tmp_path / "checkpoints"))
+    whole = costs.Estimate(compile_s=10.0, run_s=100.0, source="measured")
+    monkeypatch.setattr(costs, "estimate", lambda config: whole)
+    assert checkpoint.progress(SAC) == 0.0 and plan.default_estimate(SAC) == whole  # no checkpoint
+    done = SAC.num_evals // 2
+    history = [{"step": np.array([i, i])} for i in range(done)]
+    Checkpoint.of(SAC).save(_state(rows=1), history, 1.0, 1.0, 1)
+    assert checkpoint.progress(SAC) == done / SAC.num_evals
+    left = plan.default_estimate(SAC)
+    assert left.compile_s == 10.0 and left.run_s == pytest.approx(100.0 * (1 - done / SAC.num_evals))
+    # a checkpoint this code would not resume (another code's fingerprint) counts for nothing
+    Checkpoint(checkpoint.directory(SAC), {"key": SAC.key, "source": "old"}).save(_state(rows=1), history, 1.0, 1.0, 1)
+    assert checkpoint.progress(SAC) == 0.0 and plan.default_estimate(SAC) == whole
+
+
+def test_the_code_fingerprint_covers_training_and_not_the_analysis(tmp_path, monkeypatch, request):
+    import shutil
+
+    import dimreturn
+
+    copy = tmp_path / "dimreturn"
+    shutil.copytree(Path(dimreturn.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(checkpoint, "__file__", str(copy / "checkpoint.py"))
+    request.addfinalizer(checkpoint.source_digest.cache_clear)  # the real package's digest again after
+
+    def digest():
+        checkpoint.source_digest.cache_clear()  # read once per process otherwise
+        return checkpoint.source_digest()
+    before = digest()
+    (copy / "analysis" / "figures.py").write_text((copy / "analysis" / "figures.py").read_text() + "\n# x\n")
+    (copy / "book" / "page.py").write_text((copy / "book" / "page.py").read_text() + "\n# x\n")
+    assert digest() == before
+    (copy / "estimators.py").write_text((copy / "estimators.py").read_text() + "\n# x\n")
+    assert digest() != before

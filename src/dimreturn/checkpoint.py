@@ -90,12 +90,20 @@ def directory(config: Config, seed_offset: int = 0, root: str | os.PathLike | No
     return base / (config.key if seed_offset == 0 else f"{config.key}-offset{seed_offset}")
 
 
+#: Subpackages no training process runs (the statistics, figures and the book's notebook runtime
+#: and build): a change there leaves every checkpoint resumable.
+NOT_TRAINING = ("analysis", "book")
+
+
 @functools.lru_cache(maxsize=None)
 def source_digest() -> str:
-    """sha256 over the package's ``.py`` files (relative path and contents, in path order)."""
+    """sha256 over the package's ``.py`` files that training runs (relative path and contents, in
+    path order; :data:`NOT_TRAINING` left out)."""
     package = Path(__file__).resolve().parent
     digest = hashlib.sha256()
     for path in sorted(package.rglob("*.py")):
+        if path.relative_to(package).parts[0] in NOT_TRAINING:
+            continue
         digest.update(path.relative_to(package).as_posix().encode() + b"\0")
         digest.update(path.read_bytes() + b"\0")
     return digest.hexdigest()
@@ -105,6 +113,24 @@ def fingerprint(config: Config, seed_offset: int = 0) -> dict[str, Any]:
     """What a checkpoint must match to be resumed: the run (config and seeds) and the code."""
     return dict(format=FORMAT, key=config.key, seed_offset=seed_offset, source=source_digest(),
                 jax=metadata.version("jax"), jaxlib=metadata.version("jaxlib"))
+
+
+def progress(config: Config, seed_offset: int = 0, root: str | os.PathLike | None = None) -> float:
+    """The fraction of ``config``'s log intervals (``num_evals``) its checkpoint holds, read from
+    the file's metadata only: 0 without a checkpoint, or with one that this code would not resume
+    (another run's or code's fingerprint, or a file that does not read back)."""
+    where = directory(config, seed_offset, root)
+    path = where / FILE if where is not None else None
+    if path is None or not path.is_file():
+        return 0.0
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+    except Exception:  # damaged or half-written elsewhere: load() would discard it
+        return 0.0
+    if meta.get("fingerprint") != fingerprint(config, seed_offset):
+        return 0.0
+    return min(1.0, int(meta["interval"]) / config.num_evals)
 
 
 def remove(config: Config, seed_offset: int = 0, root: str | os.PathLike | None = None) -> None:

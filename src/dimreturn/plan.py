@@ -1,7 +1,8 @@
 """Planning runs with their estimated costs: what the missing runs take on ``jobs`` parallel
 slots, and which of them fit a deadline.
 
-Estimates come from :func:`dimreturn.costs.estimate` (runs measured on this machine). Every
+Estimates come from :func:`dimreturn.costs.estimate` (runs measured on this machine), less what
+a run's checkpoint already holds (:func:`default_estimate`). Every
 function here takes the estimator as an argument, an :data:`Estimator`, so that tests pass a
 fake cost table.
 
@@ -32,10 +33,16 @@ Estimator = Callable[[Config], Optional["Estimate"]]
 
 
 def default_estimate(config: Config) -> Estimate | None:
-    """:func:`dimreturn.costs.estimate` with the committed cost table, imported when first called."""
-    from dimreturn import costs
+    """:func:`dimreturn.costs.estimate` with the committed cost table, imported when first called,
+    less the part of the run its checkpoint already holds (:func:`dimreturn.checkpoint.progress`:
+    a resumed run trains only its remaining intervals; its compile is counted whole)."""
+    import dataclasses
 
-    return costs.estimate(config)
+    from dimreturn import checkpoint, costs
+
+    whole = costs.estimate(config)
+    done = checkpoint.progress(config) if whole is not None else 0.0
+    return whole if not done else dataclasses.replace(whole, run_s=whole.run_s * (1.0 - done))
 
 
 def seconds_of(configs: Sequence[Config], estimate: Estimator) -> dict[str, float | None]:
