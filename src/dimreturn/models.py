@@ -20,6 +20,11 @@ from dimreturn.envs.base import Env, tree_where
 # policy(obs, key) -> (action given to the model, entropy bonus -alpha log pi(a|obs))
 RolloutPolicy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
+#: ``jax.named_scope`` of each model step in :func:`rollout`: it names those operations in the
+#: jaxpr (metadata only, the computation is the same), so that :mod:`dimreturn.flops` can count
+#: the model's share of an update (the simulator's, for the oracle).
+MODEL_SCOPE = "dynamics_model"
+
 
 class DynamicsModel(Protocol):
     needs_snapshots: bool
@@ -73,7 +78,8 @@ def rollout(model: DynamicsModel, params: Any, state: Any, obs: jax.Array, polic
         state, obs, done = carry
         k_pi, k_model = jax.random.split(k)
         action, entropy = policy(obs, k_pi)
-        nstate, nobs, reward, term = model.step(params, state, action, k_model)
+        with jax.named_scope(MODEL_SCOPE):
+            nstate, nobs, reward, term = model.step(params, state, action, k_model)
         nstate = tree_where(done, state, nstate)
         nobs = jnp.where(done, obs, nobs)
         reward = jnp.where(done, 0.0, reward)

@@ -21,7 +21,9 @@ scored 0, stratified bootstrap seeded by :func:`~dimreturn.analysis.aggregate.in
 - **At what cost** (:func:`cost_table`): final performance per (method, H) against the
   measured run time per seed-transition, ``run_s / (seeds * total_steps)`` from each record's
   provenance (compile time apart: :func:`dimreturn.analysis.tidy.timing_records`), and, where
-  the timing table has a ``flops_per_update`` column, against XLA's FLOP count of one update.
+  the timing table has a ``flops_per_update`` column, against the FLOPs of one update counted on
+  its jaxpr from the run's config (:mod:`dimreturn.flops`: XLA's own count takes each loop body
+  once, so a rollout of H simulator steps would count as one).
 - **Where it stops** (:func:`saturating_horizon`): per env and method, the smallest H whose
   final IQM lies inside the 95 % CI of the best H's, and what that says about the paper's
   claim (peak at most H = 5; actor expansion worse for long horizons; DQN no gain).
@@ -204,7 +206,7 @@ def performance_profiles(table: pd.DataFrame, methods: Sequence[str] | None = No
 # ----- at what cost -----------------------------------------------------------------------------
 #: Cost axes of :func:`cost_table`: column -> axis label.
 COSTS = {"seconds_per_transition": "run time per seed-transition (s)",
-         "flops_per_update": "XLA FLOPs of one update"}
+         "flops_per_update": "FLOPs of one update"}
 
 
 def seconds_per_transition(timing: pd.DataFrame) -> pd.Series:
@@ -228,19 +230,23 @@ def cost_table(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str]
                envs: Sequence[str] | None = None) -> pd.DataFrame:
     """At what cost: per method and H, final performance (as
     :func:`~dimreturn.analysis.aggregate.final_performance`, with its CI) next to its cost, the
-    mean over the same envs of :func:`seconds_per_transition` and, where ``timing`` has it, of
-    ``flops_per_update``. Runs are matched to ``timing`` rows by record ``key``; an env whose
-    run has no timing row is left out of the cost mean (``n_timed`` counts the others).
+    mean over the same envs of :func:`seconds_per_transition` and, where ``timing`` has them, of
+    ``flops_per_update`` and ``model_flops_per_update`` (the dynamics model's part of it:
+    :func:`dimreturn.flops.with_flops`). Runs are matched to ``timing`` rows by record ``key``;
+    an env whose run has no timing row is left out of the cost mean (``n_timed`` counts the
+    others).
 
     Columns: method, horizon, estimate, lo, hi, n_envs, seconds_per_transition,
-    flops_per_update, n_timed, device (the machines that measured the times)."""
+    flops_per_update, model_flops_per_update, n_timed, device (the machines that measured the
+    times)."""
     if "key" not in timing or "key" not in table:
         raise ValueError("matching runs to their timings needs a 'key' column in both tables")
     perf = ag.final_performance(table, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
                                 metric=metric, diverged=diverged, across=across, envs=envs)
     t = timing.assign(seconds_per_transition=seconds_per_transition(timing))
-    if "flops_per_update" not in t:
-        t = t.assign(flops_per_update=np.nan)
+    for col in ("flops_per_update", "model_flops_per_update"):
+        if col not in t:
+            t = t.assign(**{col: np.nan})
     t = t.drop_duplicates("key").set_index("key")
     fam = ag.with_baseline(table, list(perf["method"].unique()), baseline)
     fam = fam if envs is None else fam[fam["env"].isin(envs)]
@@ -251,10 +257,12 @@ def cost_table(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str]
         sub = t.loc[timed]
         rows.append(dict(seconds_per_transition=float(sub["seconds_per_transition"].mean()) if timed else np.nan,
                          flops_per_update=float(sub["flops_per_update"].mean()) if timed else np.nan,
+                         model_flops_per_update=float(sub["model_flops_per_update"].mean()) if timed else np.nan,
                          n_timed=len(timed), device=", ".join(sorted(sub["device"].astype(str).unique()))
                          if timed and "device" in sub else ""))
     costs = pd.DataFrame(rows, index=perf.index,
-                         columns=["seconds_per_transition", "flops_per_update", "n_timed", "device"])
+                         columns=["seconds_per_transition", "flops_per_update", "model_flops_per_update",
+                                  "n_timed", "device"])
     return pd.concat([perf.drop(columns="n_seeds"), costs], axis=1)
 
 

@@ -761,11 +761,11 @@ def cost_of_return(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[
                    ) -> matplotlib.figure.Figure:
     """At what cost (not in the paper): per cost axis (a panel; default
     :func:`dimreturn.analysis.beyond.available_costs`: the measured run time per
-    seed-transition, and XLA's FLOPs of one update where ``timing`` has a ``flops_per_update``
-    column), each (method, H)'s final performance (as ``final_performance``, ``across`` envs,
-    with its ``confidence`` CI) against its cost (:func:`dimreturn.analysis.beyond.cost_table`)
-    on a log axis. One line per method through its horizons in order, each point marked with
-    its H; H = 0, the shared baseline, in black. The run-time panel names the machine(s) that
+    seed-transition, and the FLOPs of one update (:mod:`dimreturn.flops`) where ``timing`` has
+    a ``flops_per_update`` column), each (method, H)'s final performance (as
+    ``final_performance``, ``across`` envs, with its ``confidence`` CI) against its cost
+    (:func:`dimreturn.analysis.beyond.cost_table`) on a log axis. One line per method through its
+    horizons in order, each point marked with its H; H = 0, the shared baseline, in black. The run-time panel names the machine(s) that
     measured the times. Axes: one per cost; labelled containers: H = 0 and one per method."""
     methods, agent = _default_rows(table, methods, agent)
     stats = beyond.cost_table(table, timing, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
@@ -802,7 +802,8 @@ def cost_of_return(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[
                             capsize=0, label=_h_label(0, agent), zorder=4)
             ax.set_xlabel(beyond.COSTS.get(cost, cost))
             ax.set_title(f"measured on {'; '.join(devices) or 'unknown machine'}" if cost == "seconds_per_transition"
-                         else "XLA cost analysis" if cost == "flops_per_update" else cost, fontweight="normal")
+                         else "counted on the update's jaxpr" if cost == "flops_per_update" else cost,
+                         fontweight="normal")
         axes[0, 0].set_ylabel(f"max IQM normalized return\n({across} over envs, {int(confidence * 100)}% CI)")
         handles = [Line2D([], [], color=BASELINE_COLOR, marker="*", ms=8, ls="", label=_h_label(0, agent))] + [
             Line2D([], [], color=colours[m], marker="o", label=method_label(m, False)) for m in methods]

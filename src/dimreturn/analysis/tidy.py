@@ -4,7 +4,8 @@
   ``target_mean_h{H}``, ``target_var_h{H}``, one row per checkpoint) as one row per
   (checkpoint, H), the input of :func:`dimreturn.analysis.figures.target_distribution`.
 - :func:`timing_records`: one row per stored run with its measured compile and run time and the
-  device it ran on, the input of :func:`dimreturn.analysis.tables.computation_time_table`.
+  device it ran on, the input of :func:`dimreturn.analysis.tables.computation_time_table`, and
+  optionally the FLOPs of one update counted from its config (:mod:`dimreturn.flops`).
 - :func:`device_label`: a record's machine in a few words.
 """
 
@@ -69,11 +70,14 @@ def device_label(provenance: Mapping[str, Any]) -> str:
     return f"{platform}: {', '.join(kinds) or 'unknown'}" + (f" x{len(devices)}" if len(devices) > 1 else "")
 
 
-def timing_records(store, configs: Iterable[Config]) -> pd.DataFrame:
+def timing_records(store, configs: Iterable[Config], flops: bool = False) -> pd.DataFrame:
     """One row per config stored in ``store`` (a :class:`~dimreturn.store.Store`): env, method,
     horizon, particles, gamma, seeds, total_steps (collected transitions per seed), compile_s,
     run_s, device (:func:`device_label`), host, key. Configs without a valid record are left
-    out."""
+    out. ``flops``: also ``flops_per_update`` and ``model_flops_per_update``, the FLOPs of one
+    update of each row's config and the dynamics model's part of them, counted from the config
+    (:func:`dimreturn.flops.with_flops`; the records do not store them)."""
+    configs = list(configs)
     rows = []
     for config in configs:
         if not store.has(config):
@@ -83,5 +87,10 @@ def timing_records(store, configs: Iterable[Config]) -> pd.DataFrame:
                          gamma=config.gamma, seeds=config.seeds, total_steps=config.total_steps,
                          compile_s=float(prov["compile_s"]), run_s=float(prov["run_s"]), device=device_label(prov),
                          host=prov.get("host"), key=config.key))
-    return pd.DataFrame(rows, columns=["env", "method", "horizon", "particles", "gamma", "seeds", "total_steps",
-                                       "compile_s", "run_s", "device", "host", "key"])
+    out = pd.DataFrame(rows, columns=["env", "method", "horizon", "particles", "gamma", "seeds", "total_steps",
+                                      "compile_s", "run_s", "device", "host", "key"])
+    if flops:
+        from dimreturn import flops as flop_count
+
+        out = flop_count.with_flops(out, configs)
+    return out
