@@ -133,13 +133,16 @@ def test_each_pages_findings_on_synthetic_runs():
     sac = syn.learning_curves(envs=("inverted_pendulum",), horizons=(0, 1, 5), seeds=3, num_evals=6, diverge=False)
     sat = beyond.saturating_horizon(sac, ag_methods(sac, "sac"), reps=200)
     timing = pd.DataFrame([dict(env="inverted_pendulum", method=m, horizon=h, run_s=s, seeds=3, total_steps=1000,
-                                key=f"{m}{h}") for m, s in (("sac-retrace", 30.0), ("sac-ce-ensemble", 300.0))
-                           for h in (1, 5)])
+                                key=f"{m}{h}", flops_per_update=f)
+                           for m, s, f in (("sac-retrace", 30.0, 1e7), ("sac-ce-ensemble", 300.0, 4e7)) for h in (1, 5)])
     page = findings.continuous(sac, sat, "sac", timing, reps=200)
     assert set(page) == {"Horizon, CE (oracle)", "Horizon, CE (NN)", "Horizon, Retrace", "Horizon, AE",
                          "Model accuracy, CE", "Model accuracy, AE", "Retrace against CE (NN)"}
     assert all(f.verdict in findings.VERDICTS for f in page.values())
-    assert "×10 at H = 1" in page["Retrace against CE (NN)"].evidence
+    assert "Time per seed-transition, CE (NN) over Retrace: ×10 at H = 1" in page["Retrace against CE (NN)"].evidence
+    assert "FLOPs per update, CE (NN) over Retrace: ×4 at H = 1" in page["Retrace against CE (NN)"].evidence
+    no_flops = findings.continuous(sac, sat, "sac", timing.drop(columns="flops_per_update"), reps=200)
+    assert "FLOPs" not in no_flops["Retrace against CE (NN)"].evidence
     only_ce = sac[sac["method"].isin(["sac", "sac-ce-oracle"])]
     page = findings.continuous(only_ce, beyond.saturating_horizon(only_ce, ["sac-ce-oracle"], reps=200), "sac")
     assert page["Model accuracy, CE"].verdict == page["Retrace against CE (NN)"].verdict == UNMEASURED

@@ -115,13 +115,14 @@ def model_accuracy(gap: pd.DataFrame, kind: str = "CE", margin: float = MARGIN) 
 
 # ----- F3: Retrace against critic expansion -----------------------------------------------------
 def retrace_matches_model(gap: pd.DataFrame, seconds: Mapping[int, tuple[float, float]] | None = None,
-                          margin: float = MARGIN) -> Finding:
+                          margin: float = MARGIN, flops: Mapping[int, tuple[float, float]] | None = None) -> Finding:
     """F3: model-free Retrace matches critic expansion with the learned model, at a fraction of
     its compute. ``gap`` is Retrace minus CE (NN) (:func:`~dimreturn.analysis.aggregate.final_performance_gap`
     with Retrace first): ``holds`` when at every H the gap's lower bound is at least ``-margin``
     (Retrace at most marginally worse), ``does not hold`` when at some H its upper bound is below
     ``-margin``, else ``not settled``. ``seconds``: H -> (Retrace, CE (NN)) measured seconds per
-    seed-transition, stated as the cost ratio."""
+    seed-transition, ``flops``: H -> (Retrace, CE (NN)) FLOPs of one update; each stated as the
+    cost ratio."""
     claim = ("model-free Retrace performs comparably to critic expansion with a learned model, at a "
              "fraction of its compute (section 4, tab:computation_times).")
     if gap.empty:
@@ -130,9 +131,10 @@ def retrace_matches_model(gap: pd.DataFrame, seconds: Mapping[int, tuple[float, 
     verdict = FAILS if FAILS in per_h else HOLDS if all(v == HOLDS for v in per_h) else UNSETTLED
     text = "; ".join(f"H = {int(r.horizon)}: {_ci(r.estimate, r.lo, r.hi)}" for r in gap.itertuples())
     cost = ""
-    if seconds:
-        cost = " Time per seed-transition, CE (NN) over Retrace: " + ", ".join(
-            f"×{_num(ce / rt)} at H = {h}" for h, (rt, ce) in sorted(seconds.items()) if rt > 0) + "."
+    for what, pairs in (("Time per seed-transition", seconds), ("FLOPs per update", flops)):
+        ratios = [f"×{_num(ce / rt)} at H = {h}" for h, (rt, ce) in sorted((pairs or {}).items()) if rt > 0]
+        if ratios:
+            cost += f" {what}, CE (NN) over Retrace: " + ", ".join(ratios) + "."
     return Finding(claim, verdict, f"Retrace minus CE (NN), in normalized final return, against a margin of "
                                    f"{_num(margin)}: {text}.{cost}")
 
@@ -240,13 +242,17 @@ CLAIMS = {
 }
 
 
-def _seconds(timing: pd.DataFrame | None, fast: str, slow: str) -> dict[int, tuple[float, float]]:
-    """H -> (``fast``, ``slow``) mean measured seconds per seed-transition over the envs both ran."""
-    if timing is None or timing.empty:
+def _costs(timing: pd.DataFrame | None, fast: str, slow: str, column: str = "seconds_per_transition"
+           ) -> dict[int, tuple[float, float]]:
+    """H -> (``fast``, ``slow``) mean ``column`` of the timing table (seconds per seed-transition,
+    computed; or ``flops_per_update`` where the table has it) over the envs both ran."""
+    if timing is None or timing.empty or (column != "seconds_per_transition" and column not in timing):
         return {}
     from dimreturn.analysis.beyond import seconds_per_transition
 
-    t = timing.assign(spt=seconds_per_transition(timing)).groupby(["method", "horizon", "env"])["spt"].mean()
+    if column == "seconds_per_transition":
+        timing = timing.assign(seconds_per_transition=seconds_per_transition(timing))
+    t = timing.dropna(subset=[column]).groupby(["method", "horizon", "env"])[column].mean()
     out = {}
     for h in sorted({h for m, h, _ in t.index if m == fast and h > 0}):
         envs = [e for m, hh, e in t.index if m == fast and hh == h and (slow, h, e) in t.index]
@@ -277,7 +283,8 @@ def continuous(table: pd.DataFrame, saturation: pd.DataFrame, agent: str = "sac"
     retrace, nn = f"{agent}-retrace", f"{agent}-ce-ensemble"
     gap = (ag.final_performance_gap(table, retrace, nn, reps=reps) if {retrace, nn} <= present
            else pd.DataFrame(columns=["horizon", "estimate", "lo", "hi"]))
-    out["Retrace against CE (NN)"] = retrace_matches_model(gap, _seconds(timing, retrace, nn))
+    out["Retrace against CE (NN)"] = retrace_matches_model(gap, _costs(timing, retrace, nn),
+                                                           flops=_costs(timing, retrace, nn, "flops_per_update"))
     return out
 
 
