@@ -107,7 +107,7 @@ def model_accuracy(gap: pd.DataFrame, kind: str = "CE", margin: float = MARGIN) 
     if gap.empty:
         return Finding(claim, UNMEASURED, f"No H at which both {kind} (oracle) and {kind} (NN) ran.")
     per_h = [HOLDS if r.hi <= margin else FAILS if r.lo > margin else UNSETTLED for r in gap.itertuples()]
-    verdict = FAILS if FAILS in per_h else HOLDS if all(v == HOLDS for v in per_h) else UNSETTLED
+    verdict = _combine(per_h)
     text = "; ".join(f"H = {int(r.horizon)}: {_ci(r.estimate, r.lo, r.hi)}" for r in gap.itertuples())
     return Finding(claim, verdict, f"Oracle minus NN, in normalized final return, against a margin of "
                                    f"{_num(margin)}: {text}.")
@@ -128,7 +128,7 @@ def retrace_matches_model(gap: pd.DataFrame, seconds: Mapping[int, tuple[float, 
     if gap.empty:
         return Finding(claim, UNMEASURED, "No H at which both Retrace and CE (NN) ran.")
     per_h = [HOLDS if r.lo >= -margin else FAILS if r.hi < -margin else UNSETTLED for r in gap.itertuples()]
-    verdict = FAILS if FAILS in per_h else HOLDS if all(v == HOLDS for v in per_h) else UNSETTLED
+    verdict = _combine(per_h)
     text = "; ".join(f"H = {int(r.horizon)}: {_ci(r.estimate, r.lo, r.hi)}" for r in gap.itertuples())
     cost = ""
     for what, pairs in (("Time per seed-transition", seconds), ("FLOPs per update", flops)):
@@ -334,7 +334,7 @@ def particles_same_return(single: pd.DataFrame, several: pd.DataFrame, margin: f
                         HOLDS if not disjoint and abs(diff) <= margin else UNSETTLED)
         parts.append(f"{method_label(r.method, agent=False)} H = {int(r.horizon)}: {_ci(r.estimate_p, r.lo_p, r.hi_p)} "
                      f"with particles against {_ci(r.estimate_1, r.lo_1, r.hi_1)} with one")
-    verdict = FAILS if FAILS in verdicts else HOLDS if all(v == HOLDS for v in verdicts) else UNSETTLED
+    verdict = _combine(verdicts)
     return Finding(claim, verdict, f"Final performance, margin {_num(margin)}: " + "; ".join(parts) + ".")
 
 
