@@ -64,7 +64,7 @@ def schedule(args) -> dict:
     out = {"config": cfg.to_dict(), "variants": {}}
     for name, overrides in (("ours", {}), ("authors", {"epochs_per_step": 1.0})):
         tr = Train(cfg)
-        _with_model(tr, Ensemble(cfg, tr.env, **overrides))
+        _with_model(tr, Ensemble(cfg, tr.env, tr.schedule, **overrides))
         t0 = time.perf_counter()
         table, compile_s, run_s = _run(tr)
         n_updates = _model_updates(tr, cfg)

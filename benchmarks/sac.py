@@ -210,13 +210,13 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
         tr = Train(config.replace(seeds=1))
         rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
         if config.expansion != "critic":  # the simulator's loops would be counted once per loop
-            one = jax.jit(lambda rs, k: tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step))
+            one = jax.jit(lambda rs, k: tr.agent.update(rs.agent, rs.model, rs.norm, rs.replay, k, rs.step))
             flops[config.expansion] = _flops(one, rs, jax.random.PRNGKey(0))
 
         @jax.jit
         def updates(rs):
             def body(rs, k):
-                new, m = tr.agent.update(rs.agent, rs.norm, rs.replay, k, rs.step)
+                new, m = tr.agent.update(rs.agent, rs.model, rs.norm, rs.replay, k, rs.step)
                 return rs.replace(agent=new), m["critic_loss"]
             return jax.lax.scan(body, rs, jax.random.split(rs.key, n))[1]
         return tr, rs, updates
@@ -233,7 +233,7 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
         def raw(snapshots, key):
             def body(state, k):
                 if with_policy:
-                    action, _ = jax.vmap(lambda o, kk: tr.agent._target_action(params, rs.norm(o), kk))(
+                    action, _ = jax.vmap(lambda o, kk: tr.agent.target_action(params, rs.norm(o), kk))(
                         state.obs, jax.random.split(k, B * P))
                 else:
                     action = jnp.zeros((B * P, env.action_size))
@@ -251,7 +251,7 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
     @functools.partial(jax.jit, static_argnums=2)
     def retrace_passes(p, key, times=n):
         def body(total, k):
-            a, ent = ag._target_action(p, extra_obs, k)
+            a, ent = ag.target_action(p, extra_obs, k)
             q = ag.critic_net.apply(p.target_critic, jnp.concatenate([extra_obs, extra_obs], 1),
                                     jnp.concatenate([a, extra_actions], 1))
             return total + q.sum() + ent.sum(), None

@@ -65,7 +65,7 @@ def main(argv=None) -> None:
             r0 = one(r)
 
             def body(a, k):
-                new, m = tr.agent.update(a, r0.norm, r0.replay, k, r0.step)
+                new, m = tr.agent.update(a, r0.model, r0.norm, r0.replay, k, r0.step)
                 return new, m["critic_loss"]
 
             return jax.lax.scan(body, r0.agent, jax.random.split(r0.key, n))[1]

@@ -27,12 +27,15 @@ import pandas as pd
 
 
 def digest(table: pd.DataFrame) -> str:
-    """SHA-256 over the column names, dtypes and raw bytes of ``table`` (NaN compares equal)."""
+    """SHA-256 over the column names, dtypes and raw bytes of ``table`` (NaN compares equal).
+
+    A column of Python objects (text) is hashed by its values' text, not by its raw bytes (the
+    objects' addresses, which differ from process to process)."""
     h = hashlib.sha256()
     for col in table.columns:
         values = np.ascontiguousarray(table[col].to_numpy())
         h.update(f"{col}:{values.dtype}:{values.shape}".encode())
-        h.update(values.tobytes())
+        h.update("\0".join(map(str, values)).encode() if values.dtype == object else values.tobytes())
     return h.hexdigest()
 
 

@@ -37,7 +37,7 @@ def test_critic_targets_carry_no_gradient(expansion, horizon):
     def tied(critic):  # the critic also appears inside the target
         return ag._critic_loss(critic, p.replace(target_critic=critic), None, rs.norm, batch, k_t)[0]
 
-    y, _ = ag._critic_target(p.replace(target_critic=p.critic), None, rs.norm, batch, k_t)
+    y, _ = ag.critic_target(p.replace(target_critic=p.critic), None, rs.norm, batch, k_t)
     first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if expansion == "retrace" else batch
 
     def constant(critic):
@@ -48,7 +48,7 @@ def test_critic_targets_carry_no_gradient(expansion, horizon):
     leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: jnp.abs(a - b).max(), g_tied, g_const))
     assert max(float(x) for x in leaves) < 1e-6
     # ... and the target does depend on the target critic (so the test above can fail).
-    dy = jax.grad(lambda c: ag._critic_target(p.replace(target_critic=c), None, rs.norm, batch, k_t)[0].sum())(p.critic)
+    dy = jax.grad(lambda c: ag.critic_target(p.replace(target_critic=c), None, rs.norm, batch, k_t)[0].sum())(p.critic)
     assert max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(dy)) > 0
 
 
@@ -61,7 +61,7 @@ def test_ddpg_critic_expansion_target_by_hand(horizon):
     tr, rs = warm(cfg, env)
     ag, p, norm = tr.agent, rs.agent.params, rs.norm
     batch = batch_of(tr, rs, jax.random.PRNGKey(1))
-    y, _ = ag._critic_target(p, None, norm, batch, jax.random.PRNGKey(2))
+    y, _ = ag.critic_target(p, None, norm, batch, jax.random.PRNGKey(2))
 
     mu = lambda s: jnp.tanh(ag.policy_net.apply(p.target_policy, norm(s)))  # noqa: E731
     gamma = cfg.gamma
@@ -115,8 +115,8 @@ class PoisonedAgent:
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
-    def update(self, state, norm, replay, key, step):
-        new, metrics = self.inner.update(state, norm, replay, key, step)
+    def update(self, state, model, norm, replay, key, step):
+        new, metrics = self.inner.update(state, model, norm, replay, key, step)
         poison = (jax.lax.axis_index(SEED_AXIS) == 0) & (step >= self.at)
         metrics[self.metric] = jnp.where(poison, jnp.nan, metrics[self.metric])
         new = new.replace(params=jax.tree_util.tree_map(lambda x: jnp.where(poison, jnp.nan, x), new.params))
@@ -222,10 +222,10 @@ def test_retrace_target_on_replay_windows_matches_the_recursive_definition(agent
     ag, p, norm = tr.agent, rs.agent.params, rs.norm
     w = jax.device_get(rb.sample_windows(rs.replay, jax.random.PRNGKey(1), 64, H + 1))
     key = jax.random.PRNGKey(2)
-    v = np.asarray(ag._value(p, p.target_critic, norm, jnp.asarray(w["next_obs"]), key), np.float64)
+    v = np.asarray(ag.value(p, p.target_critic, norm, jnp.asarray(w["next_obs"]), key), np.float64)
     q = np.asarray(ag.critic_net.apply(p.target_critic, norm(jnp.asarray(w["obs"])), jnp.asarray(w["action"])).min(-1),
                    np.float64)
-    mean, std = (np.asarray(x) for x in ag._dist(p.policy if agent == "sac" else p.target_policy,
+    mean, std = (np.asarray(x) for x in ag.dist(p.policy if agent == "sac" else p.target_policy,
                                                    norm(jnp.asarray(w["obs"]))))
     # A behaviour density that makes pi/mu = exp(-u), u ~ U(-1, 1): half the ratios clipped at 1
     # (uniform warm-up actions alone give ratios of 1e-30 for DDPG's narrow noise).

@@ -126,7 +126,7 @@ def test_linear_system_trained_in_loop_and_oracle_compounding_error_is_zero():
             jax.random.PRNGKey(1), valid)
     perfect = open_loop_error(Oracle(env), None, *args)
     assert all(float(e) == 0.0 for e in perfect.values()), perfect
-    learned = open_loop_error(tr.model, one.agent.model_params, *args)
+    learned = open_loop_error(tr.model, one.model, *args)
     assert all(float(e) > 0.0 for e in learned.values()), learned  # so the check above can fail
 
 

@@ -55,7 +55,7 @@ def test_finished_training_episodes_restart_from_a_fresh_reset(seed_vmap):
     action = jnp.full((n, env.action_size), 0.3)
     extras = jax.vmap(tr.agent.random_act)(jax.random.split(jax.random.PRNGKey(1), n))[1]
     key = jax.random.PRNGKey(2)
-    step = lambda r: tr._env_step(r, action, extras, key)[0].env_state  # noqa: E731
+    step = lambda r: tr.env_step(r, action, extras, key)[0].env_state  # noqa: E731
     if seed_vmap:  # the cond on "any episode ended" becomes a select under vmap
         step = lambda r, f=step: jax.tree_util.tree_map(lambda x: x[0], jax.vmap(f)(  # noqa: E731
             jax.tree_util.tree_map(lambda x: x[None], r)))

@@ -60,3 +60,112 @@ class LinearEnv(Env):
 
     def termination_fn(self, obs, action, next_obs):
         return jnp.abs(next_obs[..., 0]) > self.limit
+
+
+class ToyModel:
+    """A learned linear model ``s' = W [s, a]`` behind :class:`dimreturn.contracts.DynamicsModel`,
+    trained by one gradient step at pretraining and at each fit. Its parameters count the fits
+    and mark the pretraining, its optimiser state counts the gradient steps, and it asks the
+    replay to keep the snapshot of ``s`` (``replay_fields``): a test sees every lifecycle call."""
+
+    needs_snapshots = False
+    learned = True
+    replay_fields = {"snapshot": True}
+
+    def __init__(self, env: LinearEnv, lr: float = 0.05, batch: int = 16):
+        self.env, self.lr, self.batch = env, lr, batch
+
+    def init(self, key, obs_shape, action_size):
+        del key
+        d = obs_shape[0]
+        params = {"W": jnp.zeros((d, d + action_size)), "pretrained": jnp.zeros(()), "fits": jnp.zeros(())}
+        return params, jnp.int32(0)
+
+    def start(self, snapshot, obs, key):
+        del snapshot, key
+        return obs
+
+    def step(self, params, state, action, key):
+        del key
+        nxt = params["W"] @ jnp.concatenate([state, action])
+        return nxt, nxt, -jnp.sum(nxt**2) - 0.1 * jnp.sum(action**2), jnp.abs(nxt[0]) > self.env.limit
+
+    def _loss(self, W, batch):
+        x = jnp.concatenate([batch["obs"], batch["action"]], axis=-1)
+        return jnp.mean(jnp.square(x @ W.T - batch["next_obs"]))
+
+    def _sgd(self, params, replay, key):
+        from dimreturn import replay as rb
+
+        W = params["W"] - self.lr * jax.grad(self._loss)(params["W"], rb.sample(replay, key, self.batch))
+        return {**params, "W": W}
+
+    def pretrain(self, params, opt, norm, replay, key):
+        del norm
+        return {**self._sgd(params, replay, key), "pretrained": jnp.ones(())}, opt + 1
+
+    def fit(self, params, opt, norm, replay, key, step):
+        del norm, step
+        return {**self._sgd(params, replay, key), "fits": params["fits"] + 1}, opt + 1, {}
+
+    def metrics(self, params, norm, replay, key):
+        from dimreturn import replay as rb
+
+        del norm
+        return {"toy_model_mse": self._loss(params["W"], rb.sample(replay, key, 64)),
+                "toy_model_fits": params["fits"], "toy_model_pretrained": params["pretrained"]}
+
+
+class ToyAgent:
+    """A linear critic ``Q(s) = w . s`` behind :class:`dimreturn.contracts.Agent`: uniform
+    behaviour, the zero action in evaluation, and one TD step per update toward the H-step
+    target through the model (:func:`dimreturn.estimators.expansion_target`)."""
+
+    replay_fields = {"next_snapshot": False}
+    window = 1
+    draws_model_keys = False
+
+    def __init__(self, env: LinearEnv, model, horizon: int = 2, gamma: float = 0.9, lr: float = 0.01):
+        self.env, self.model, self.horizon, self.gamma, self.lr = env, model, horizon, gamma, lr
+
+    def init(self, key, obs_shape):
+        del key
+        return {"w": jnp.zeros(obs_shape)}
+
+    def random_act(self, key):
+        A = self.env.action_size
+        return (jax.random.uniform(key, (A,), minval=-1.0, maxval=1.0),
+                {"log_prob": jnp.float32(-A * jnp.log(2.0))})
+
+    def act(self, state, norm, obs, key, step):
+        del state, norm, obs, step
+        return self.random_act(key)
+
+    def eval_act(self, state, norm, obs, key):
+        del state, norm, obs, key
+        return jnp.zeros((self.env.action_size,))
+
+    def critic_target(self, state, model, batch, key):
+        """``[B]`` H-step targets: the replayed transition, then ``H`` model steps of the zero policy."""
+        from dimreturn.estimators import expansion_target
+        from dimreturn.models import rollout
+
+        policy = lambda obs, k: (jnp.zeros((self.env.action_size,)), jnp.zeros(()))  # noqa: E731
+
+        def one(obs1, r0, d0, k):
+            ro = rollout(self.model, model, self.model.start(None, obs1, k), obs1, policy, self.horizon, k, done=d0)
+            return expansion_target(r0, d0, ro.rewards, ro.terminated, state["w"] @ ro.obs[-1], self.gamma)
+
+        B = batch["reward"].shape[0]
+        return jax.vmap(one)(batch["next_obs"], batch["reward"], batch["terminated"], jax.random.split(key, B))
+
+    def update(self, state, model, norm, replay, key, step):
+        from dimreturn import replay as rb
+
+        del norm, step
+        k_batch, k_target = jax.random.split(key)
+        batch = rb.sample(replay, k_batch, 16)
+        y = jax.lax.stop_gradient(self.critic_target(state, model, batch, k_target))
+        loss, g = jax.value_and_grad(lambda w: jnp.mean(jnp.square(batch["obs"] @ w - y)))(state["w"])
+        return {"w": state["w"] - self.lr * g}, {"critic_loss": loss, "critic_grad_mean": g.mean(),
+                                                 "target_mean": y.mean()}

@@ -40,14 +40,19 @@ class AgentState:
     policy_opt: Any
     critic_opt: Any
     alpha_opt: Any
-    model_params: Any  # dynamics-model parameters (None for the oracle)
-    model_opt: Any
 
 
 class ContinuousAgent:
-    """SAC (``config.agent == 'sac'``) or DDPG (``'ddpg'``) with the configured expansion."""
+    """SAC (``config.agent == 'sac'``) or DDPG (``'ddpg'``) with the configured expansion: an
+    :class:`~dimreturn.contracts.Agent`.
 
-    def __init__(self, config: Config, env: Env, model: DynamicsModel | None):
+    Public target helpers (the Q3 and appendix-A analyses use them): :meth:`dist`,
+    :meth:`target_action`, :meth:`policy_action`, :meth:`value`, :meth:`critic_target`.
+    """
+
+    draws_model_keys = True
+
+    def __init__(self, config: Config, env: Env, model: DynamicsModel):
         self.config = config
         self.hp = config.continuous
         self.env = env
@@ -68,63 +73,28 @@ class ContinuousAgent:
         self.policy_tx = optax.adam(self.hp.actor_lr)
         self.critic_tx = optax.adam(self.hp.critic_lr)
         self.alpha_tx = optax.adam(self.hp.alpha_lr)
-        # What the replay must keep for this expansion (snapshots are the costly part).
-        self.replay_fields = {"snapshot": self.expansion == "actor" and self._model_needs_snapshots(),
-                              "next_snapshot": self.expansion == "critic" and self._model_needs_snapshots()}
-        if config.target_analysis is not None:  # Q3 restarts the simulator from replayed s
-            self.replay_fields["snapshot"] = True
-        if model is not None and getattr(model, "replay_fields", None):
-            # e.g. the ensemble's held-out compounding error restarts the oracle from snapshots
-            self.replay_fields = {k: self.replay_fields.get(k, False) or v for k, v in
-                                  {**self.replay_fields, **model.replay_fields}.items()}
+        # Snapshots its rollouts restart the simulator from (the costly part of a replay row).
+        self.replay_fields = {"snapshot": self.expansion == "actor" and model.needs_snapshots,
+                              "next_snapshot": self.expansion == "critic" and model.needs_snapshots}
         self.window = self.horizon + 1 if self.expansion == "retrace" else 1
-
-    def _model_needs_snapshots(self) -> bool:
-        return self.model is not None and self.model.needs_snapshots
 
     # ----- initialisation -----------------------------------------------------------------
     def init(self, key: jax.Array, obs_shape: tuple[int, ...]) -> AgentState:
-        k_pi, k_q, k_model = jax.random.split(key, 3)
+        k_pi, k_q, _ = jax.random.split(key, 3)  # the third is the model's (Train.init)
         obs = jnp.zeros(obs_shape)
         act = jnp.zeros((self.action_size,))
         policy = self.policy_net.init(k_pi, obs)
         critic = self.critic_net.init(k_q, obs, act)
         log_alpha = jnp.log(jnp.asarray(self.hp.alpha_init if self.sac else 1.0, jnp.float32))
         params = Params(policy, critic, critic, None if self.sac else policy, log_alpha)
-        model_params, model_opt = (self.model.init(k_model, obs_shape, self.action_size)
-                                   if self.learned_model else (None, None))
         return AgentState(params, self.policy_tx.init(policy), self.critic_tx.init(critic),
-                          self.alpha_tx.init(log_alpha), model_params, model_opt)
-
-    # ----- the learned model's training (hooks of the loop; no-ops for the oracle) ----------
-    @property
-    def learned_model(self) -> bool:
-        return self.model is not None and hasattr(self.model, "train_step")
-
-    def pretrain(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array) -> AgentState:
-        """Fit the learned model on the warm-up data before the agent starts learning."""
-        if not self.learned_model:
-            return state
-        params, opt = self.model.pretrain(state.model_params, state.model_opt, norm, replay, key)
-        return state.replace(model_params=params, model_opt=opt)
-
-    def model_step(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array,
-                   step: jax.Array) -> tuple[AgentState, dict]:
-        """The learned model's updates after each vectorised env step (its schedule is its own)."""
-        params, opt, metrics = self.model.train_step(state.model_params, state.model_opt, norm, replay, key, step)
-        return state.replace(model_params=params, model_opt=opt), metrics
-
-    def interval_metrics(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array) -> dict:
-        """Held-out model quality at the end of each log interval (learned model only)."""
-        if not self.learned_model:
-            return {}
-        return self.model.evaluate(state.model_params, norm, replay, key)
+                          self.alpha_tx.init(log_alpha))
 
     def alpha(self, params: Params) -> jax.Array:
         return jnp.exp(params.log_alpha) if self.sac else jnp.zeros(())
 
     # ----- the policy ---------------------------------------------------------------------
-    def _dist(self, policy_params: Any, nobs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def dist(self, policy_params: Any, nobs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Pre-tanh mean and std. DDPG's behaviour is its mean plus fixed Gaussian noise."""
         if self.sac:
             return self.policy_net.apply(policy_params, nobs)
@@ -134,7 +104,7 @@ class ContinuousAgent:
     def sample(self, policy_params: Any, nobs: jax.Array, key: jax.Array
                ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Behaviour sample: (action, pre-tanh action, log-prob), reparameterised."""
-        return self._draw(*self._dist(policy_params, nobs), key)
+        return self._draw(*self.dist(policy_params, nobs), key)
 
     @staticmethod
     def _draw(mean: jax.Array, std: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -158,52 +128,58 @@ class ContinuousAgent:
             return self.sample(state.params.policy, norm(obs), key)[0]
         return jnp.tanh(self.policy_net.apply(state.params.policy, norm(obs)))
 
-    def _target_dist(self, params: Params, nobs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def target_dist(self, params: Params, nobs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Pre-tanh mean and std of the policy that targets evaluate (DDPG: the target policy's)."""
-        return self._dist(params.policy if self.sac else params.target_policy, nobs)
+        return self.dist(params.policy if self.sac else params.target_policy, nobs)
 
-    def _target_action(self, params: Params, nobs: jax.Array, key: jax.Array, dist=None
-                       ) -> tuple[jax.Array, jax.Array]:
+    def target_action(self, params: Params, nobs: jax.Array, key: jax.Array, dist=None
+                      ) -> tuple[jax.Array, jax.Array]:
         """Action and entropy bonus of the policy that targets evaluate; ``dist``: its
-        :meth:`_target_dist` at ``nobs`` where the caller has it already."""
-        mean, std = self._target_dist(params, nobs) if dist is None else dist
+        :meth:`target_dist` at ``nobs`` where the caller has it already."""
+        mean, std = self.target_dist(params, nobs) if dist is None else dist
         if self.sac:
             a, _, logp = self._draw(mean, std, key)
             return a, -self.alpha(params) * logp
         return jnp.tanh(mean), jnp.zeros(nobs.shape[:-1])
 
-    def _value(self, params: Params, critic: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
+    def policy_action(self, params: Params, nobs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Action and entropy bonus of the current policy without exploration noise: SAC a
+        sample of its policy with ``-alpha log pi(a|s)``, DDPG the online policy's mean, no bonus."""
+        if self.sac:
+            return self.target_action(params, nobs, key)
+        return jnp.tanh(self.policy_net.apply(params.policy, nobs)), jnp.zeros(nobs.shape[:-1])
+
+    def value(self, params: Params, critic: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
         """``V(s) = min_i Q_i(s, a) - alpha log pi(a|s)``, one action sample (``eq:n_step_q``)."""
         nobs = norm(obs)
-        a, ent = self._target_action(params, nobs, key)
+        a, ent = self.target_action(params, nobs, key)
         return self.critic_net.apply(critic, nobs, a).min(-1) + ent
 
     # ----- critic targets -----------------------------------------------------------------
-    def _critic_target(self, params: Params, model_params: Any, norm: Normalizer, batch: Any, key: jax.Array):
+    def critic_target(self, params: Params, model: Any, norm: Normalizer, batch: Any, key: jax.Array):
         """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance."""
         B = batch["reward"].shape[0]
         if self.expansion == "retrace":
             return self._retrace_target(params, norm, batch, key), jnp.zeros(B)
         if self.expansion != "critic":  # plain SAC/DDPG target, eq:max_ent_critic_loss
-            v = self._value(params, params.target_critic, norm, batch["next_obs"], key)
-            y = jax.vmap(estimators.n_step_return, (0, 0, 0, 0, None))(
-                batch["reward"][:, None], jnp.zeros((B, 1)), batch["terminated"][:, None], v, self.gamma)
+            v = self.value(params, params.target_critic, norm, batch["next_obs"], key)
+            y = jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None, 0))(
+                batch["reward"], batch["terminated"], jnp.zeros((B, 0)), jnp.zeros((B, 0), bool), v, self.gamma,
+                jnp.zeros((B, 0)))
             return y, jnp.zeros(B)
         # Critic expansion, eq:h_step_critic_loss: H model steps from the real s_1.
         k_start, k_roll = jax.random.split(key)
         starts = jax.vmap(self.model.start)(batch.get("next_snapshot"), batch["next_obs"],
                                             jax.random.split(k_start, B))
-        policy = lambda obs, k: self._target_action(params, norm(obs), k)  # noqa: E731
+        policy = lambda obs, k: self.target_action(params, norm(obs), k)  # noqa: E731
 
         def one(start, obs0, r0, d0, k):
             def particle(kp):
                 k_ro, k_v = jax.random.split(kp)
-                ro = rollout(self.model, model_params, start, obs0, policy, self.horizon, k_ro, done=d0)
-                boot = self._value(params, params.target_critic, norm, ro.obs[-1], k_v)
-                return estimators.n_step_return(
-                    jnp.concatenate([r0[None], ro.rewards]),
-                    jnp.concatenate([jnp.zeros((1,)), ro.entropies]),
-                    jnp.concatenate([d0[None], ro.terminated]), boot, self.gamma)
+                ro = rollout(self.model, model, start, obs0, policy, self.horizon, k_ro, done=d0)
+                boot = self.value(params, params.target_critic, norm, ro.obs[-1], k_v)
+                return estimators.expansion_target(r0, d0, ro.rewards, ro.terminated, boot, self.gamma,
+                                                   ro.entropies)
             ys = jax.vmap(particle)(jax.random.split(k, self.particles))
             return ys.mean(), ys.var()
 
@@ -222,8 +198,8 @@ class ContinuousAgent:
         """
         H = self.horizon
         nobs = norm(w["next_obs"])  # s_1..s_{H+1}
-        mean, std = dist = self._target_dist(params, nobs)
-        a, ent = self._target_action(params, nobs, key, dist)
+        mean, std = dist = self.target_dist(params, nobs)
+        a, ent = self.target_action(params, nobs, key, dist)
         q = self.critic_net.apply(params.target_critic, jnp.concatenate([nobs, nobs[:, :H]], 1),
                                   jnp.concatenate([a, w["action"][:, 1:]], 1)).min(-1)
         v, q = q[:, :H + 1] + ent, q[:, H + 1:]  # V(s_1..s_{H+1}), Q'(s_1..s_H, a_1..a_H)
@@ -232,10 +208,10 @@ class ContinuousAgent:
         return jax.vmap(estimators.retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
             w["reward"], q, v, traces, w["terminated"], w["truncated"], self.gamma, self.hp.retrace_lambda)
 
-    def _critic_loss(self, critic: Any, params: Params, model_params: Any, norm: Normalizer, batch: Any,
+    def _critic_loss(self, critic: Any, params: Params, model: Any, norm: Normalizer, batch: Any,
                      key: jax.Array):
         """``0.5 E[(Q_i(s, a) - y)^2]`` over both heads; the target ``y`` carries no gradient."""
-        y, pvar = jax.lax.stop_gradient(self._critic_target(params, model_params, norm, batch, key))
+        y, pvar = jax.lax.stop_gradient(self.critic_target(params, model, norm, batch, key))
         first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if self.expansion == "retrace" else batch
         q = self.critic_net.apply(critic, norm(first["obs"]), first["action"])
         return 0.5 * jnp.mean(jnp.square(q - y[:, None])), (y, pvar)
@@ -253,7 +229,7 @@ class ContinuousAgent:
                 return jnp.tanh(self.policy_net.apply(policy_params, norm(obs))), jnp.zeros(())
         return act
 
-    def _actor_loss(self, policy_params: Any, params: Params, model_params: Any, norm: Normalizer,
+    def _actor_loss(self, policy_params: Any, params: Params, model: Any, norm: Normalizer,
                     batch: Any, key: jax.Array) -> jax.Array:
         """Minus the actor objective ``Q^H(s, a) - alpha log pi(a|s)``, ``a ~ pi`` reparameterised.
 
@@ -283,7 +259,7 @@ class ContinuousAgent:
         def one(start, obs0, k):
             def particle(kp):
                 k_ro, k_v = jax.random.split(kp)
-                ro = rollout(self.model, model_params, start, obs0, act, self.horizon, k_ro)
+                ro = rollout(self.model, model, start, obs0, act, self.horizon, k_ro)
                 return estimators.n_step_return(ro.rewards, ro.entropies, ro.terminated,
                                                 value(ro.obs[-1], k_v)[0], self.gamma)
             return jax.vmap(particle)(jax.random.split(k, self.particles)).mean()
@@ -294,8 +270,10 @@ class ContinuousAgent:
         return -objective.mean() / (self.horizon + 1), logp
 
     # ----- one gradient update ------------------------------------------------------------
-    def update(self, state: AgentState, norm: Normalizer, replay: rb.Replay, key: jax.Array, step: jax.Array):
-        """Critic, actor, temperature and target updates on one minibatch (one per transition).
+    def update(self, state: AgentState, model: Any, norm: Normalizer, replay: rb.Replay, key: jax.Array,
+               step: jax.Array):
+        """Critic, actor, temperature and target updates on one minibatch (one per transition);
+        ``model``: the dynamics model's parameters that the expansion's rollouts read.
 
         All three losses see the parameters from before this update (the actor's objective the
         old critic and temperature); then all are stepped. So do the authors' code and brax's SAC
@@ -312,11 +290,11 @@ class ContinuousAgent:
         # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss.
         target_in = windows if self.expansion == "retrace" else batch
         (critic_loss, (y, pvar)), cg = jax.value_and_grad(self._critic_loss, has_aux=True)(
-            p.critic, p, state.model_params, norm, target_in, k_target)
+            p.critic, p, model, norm, target_in, k_target)
 
         # Actor, eq:max_ent_actor_loss / eq:h_step_actor_loss.
         (actor_loss, logp), ag = jax.value_and_grad(self._actor_loss, has_aux=True)(
-            p.policy, p, state.model_params, norm, batch, k_actor)
+            p.policy, p, model, norm, batch, k_actor)
         upd, policy_opt = self.policy_tx.update(ag, state.policy_opt)
         c_upd, critic_opt = self.critic_tx.update(cg, state.critic_opt)
 

@@ -23,9 +23,9 @@ MinAtar reference DQN of Young & Tian (2019); where the paper is silent we say w
   ``Q'``) under its own value estimate, constant between target copies except for the
   simulator's randomness; ``H = 0`` is the DQN target ``r + gamma max_a Q'(s', a)`` exactly.
 
-Every target is :func:`dimreturn.estimators.n_step_return` or
-:func:`dimreturn.estimators.retrace_target`, through :func:`expansion_target` and
-:func:`greedy_retrace_target` below (pure functions of small arrays, tested by hand).
+Every target is :func:`dimreturn.estimators.expansion_target` (with ``max_a Q'`` as the
+bootstrap) or :func:`dimreturn.estimators.retrace_target` through :func:`greedy_retrace_target`
+below (pure functions of small arrays, tested by hand).
 """
 
 from __future__ import annotations
@@ -100,20 +100,6 @@ def make_optimizer(hp: DQNHyper) -> optax.GradientTransformation:
 
 
 # ----- the targets, as pure functions of one sample ----------------------------------------------
-def expansion_target(reward: jax.Array, terminated: jax.Array, rollout_rewards: jax.Array,
-                     rollout_terminated: jax.Array, q_last: jax.Array, gamma: float) -> jax.Array:
-    """Greedy H-step target of ``Q(s_0, a_0)``, tex ``eq:n_step_q`` with ``alpha = 0``.
-
-    ``r_0 + sum_{t=1}^{H} gamma^t r_t + gamma^{H+1} max_a Q'(s_{H+1}, a)``, masked after a
-    termination: the replayed step ``(r_0, terminated_0)`` followed by ``H`` oracle steps
-    (``rollout_rewards``, ``rollout_terminated``: ``[H]``) and ``q_last``: ``[A]`` the target
-    network's Q-values at ``s_{H+1}``. With ``H = 0`` (empty rollout) this is the DQN target.
-    """
-    rewards = jnp.concatenate([reward[None], rollout_rewards])
-    ended = jnp.concatenate([terminated[None], rollout_terminated])
-    return estimators.n_step_return(rewards, jnp.zeros_like(rewards), ended, q_last.max(-1), gamma)
-
-
 def greedy_traces(q: jax.Array, actions: jax.Array, log_mu: jax.Array) -> jax.Array:
     """``min(1, pi(a|s) / mu(a|s))`` with ``pi`` greedy in ``q`` (``[T, A]``): 1 where the replayed
     action is greedy, 0 where it is not, so the trace is cut at the first non-greedy action."""
@@ -171,9 +157,12 @@ class DQNState:
 
 
 class DQNAgent:
-    """DQN with ``config.expansion`` in ``none`` (H = 0), ``critic`` (oracle) or ``retrace``."""
+    """DQN with ``config.expansion`` in ``none`` (H = 0), ``critic`` (oracle) or ``retrace``: an
+    :class:`~dimreturn.contracts.Agent`."""
 
-    def __init__(self, config: Config, env: Env, model: DynamicsModel | None):
+    draws_model_keys = False
+
+    def __init__(self, config: Config, env: Env, model: DynamicsModel):
         if not env.discrete:
             raise ValueError(f"DQN needs a discrete env, not {env.name!r}")
         self.config = config
@@ -183,12 +172,10 @@ class DQNAgent:
         self.expansion = config.expansion
         self.horizon = config.horizon
         self.gamma = config.gamma
-        if self.expansion == "critic" and (model is None or not model.needs_snapshots):
+        if self.expansion == "critic" and not model.needs_snapshots:
             raise ValueError("DQN critic expansion needs the oracle (config.model = 'oracle')")
-        if self.expansion == "critic" and hasattr(env, "layout"):
-            # Build the snapshot template now, outside any trace: built lazily inside the first
-            # traced restore, it would be cached as tracers of that trace (a leak on the next one).
-            env.layout.template
+        if self.expansion == "critic":
+            env.prepare_restore()
         self.num_actions = env.num_actions
         self.q_net = QNetwork(env.num_actions, self.hp.conv_features, self.hp.hidden)
         self.tx = make_optimizer(self.hp)
@@ -263,18 +250,20 @@ class DQNAgent:
             rewards, ended, last_obs = ro.rewards, ro.terminated, ro.obs[:, -1]
         else:  # plain DQN: no model steps
             rewards, ended, last_obs = jnp.zeros((B, 0)), jnp.zeros((B, 0), bool), batch["next_obs"]
-        q_last = self.q_values(target, last_obs)
-        return jax.vmap(expansion_target, (0, 0, 0, 0, 0, None))(
-            batch["reward"], batch["terminated"], rewards, ended, q_last, self.gamma)
+        v_last = self.q_values(target, last_obs).max(-1)  # V(s_{H+1}) = max_a Q'(s_{H+1}, a)
+        return jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None))(
+            batch["reward"], batch["terminated"], rewards, ended, v_last, self.gamma)
 
     def _loss(self, online: Any, first: Any, y: jax.Array):
         q = jnp.take_along_axis(self.q_values(online, first["obs"]), first["action"][:, None], -1)[:, 0]
         return optax.huber_loss(q, y, delta=HUBER_DELTA).mean(), q
 
     # ----- one gradient update ---------------------------------------------------------------
-    def update(self, state: DQNState, norm: Normalizer, replay: rb.Replay, key: jax.Array, step: jax.Array):
-        """One minibatch TD update (one per collected frame), then the hard target copy if due."""
-        del norm
+    def update(self, state: DQNState, model: Any, norm: Normalizer, replay: rb.Replay, key: jax.Array,
+               step: jax.Array):
+        """One minibatch TD update (one per collected frame), then the hard target copy if due.
+        ``model``: the model's parameters (``None``: the oracle needs none)."""
+        del model, norm
         k_batch, k_target = jax.random.split(key)
         windows = rb.sample_windows(replay, k_batch, self.config.batch_size, self.window)
         first = jax.tree_util.tree_map(lambda x: x[:, 0], windows)

@@ -40,7 +40,8 @@ from flax import struct
 from dimreturn import replay as rb
 from dimreturn.config import Config, EnsembleHyper
 from dimreturn.envs.base import Env
-from dimreturn.networks import MLP, Normalizer
+from dimreturn.contracts import Schedule, schedule as loop_schedule
+from dimreturn.networks import MLP, Normalizer, RunningMoments
 
 #: Open-loop horizons of the compounding-error metric (the paper's horizon grid, H > 0).
 COMPOUNDING_HORIZONS = (1, 3, 5, 10, 20, 30)
@@ -79,36 +80,6 @@ def mixture_nll(mean: jax.Array, logvar: jax.Array, y: jax.Array) -> jax.Array:
     that the model samples from (a uniformly drawn member). ``mean, logvar``: ``[M, B, D]``."""
     logp = -gaussian_nll(mean, logvar, y[None])  # [M, B]
     return -(jax.nn.logsumexp(logp, axis=0) - jnp.log(mean.shape[0]))
-
-
-@struct.dataclass
-class Moments:
-    """Running mean and variance with per-row weights (parallel-axis update, Chan et al.)."""
-
-    count: jax.Array
-    mean: jax.Array
-    m2: jax.Array
-
-    @classmethod
-    def create(cls, size: int) -> "Moments":
-        return cls(jnp.zeros(()), jnp.zeros(size), jnp.zeros(size))
-
-    def update(self, x: jax.Array, w: jax.Array) -> "Moments":
-        """Add rows ``x [N, D]`` with weights ``w [N]`` (0 or 1: held-out rows are left out)."""
-        n = w.sum()
-        b_mean = (w[:, None] * x).sum(0) / jnp.maximum(n, 1.0)
-        b_m2 = (w[:, None] * jnp.square(x - b_mean)).sum(0)
-        count = self.count + n
-        delta = b_mean - self.mean
-        mean = self.mean + delta * n / jnp.maximum(count, 1.0)
-        m2 = self.m2 + b_m2 + jnp.square(delta) * self.count * n / jnp.maximum(count, 1.0)
-        return Moments(count, mean, m2)
-
-    @property
-    def std(self) -> jax.Array:
-        """Standard deviation; 1 for a (so far) constant dimension, as MBPO's StandardScaler."""
-        var = self.m2 / jnp.maximum(self.count, 1.0)
-        return jnp.where(var < 1e-12, 1.0, jnp.sqrt(jnp.maximum(var, 1e-12)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,22 +122,28 @@ class EnsembleParams:
 
     weights: Any  # {"nets": member-stacked MLP params, "min_logvar": [D], "max_logvar": [D]}
     input_norm: Normalizer  # the agent's observation normaliser at the last update
-    targets: Moments  # running statistics of the training targets [delta obs, reward]
+    targets: RunningMoments  # running statistics of the training targets [delta obs, reward]
 
 
 class Ensemble:
-    """The learned model behind the :class:`~dimreturn.models.DynamicsModel` protocol, plus
-    the training hooks that :class:`~dimreturn.continuous.ContinuousAgent` calls.
+    """The learned model behind the :class:`~dimreturn.contracts.DynamicsModel` protocol: its
+    rollout step and its lifecycle (init, pretrain, fit, metrics), which the loop calls.
 
+    ``schedule``: the loop's (:func:`dimreturn.contracts.schedule` of ``config`` by default).
     ``overrides`` replace fields of ``config.ensemble``, e.g. the
     authors' schedule in the benchmark: ``Ensemble(config, env, epochs_per_step=1.0)``.
     """
 
     needs_snapshots = False
+    learned = True
     #: The held-out compounding error restarts the simulator from the start's snapshot.
     replay_fields = {"snapshot": True}
 
-    def __init__(self, config: Config, env: Env, **overrides: Any):
+    @classmethod
+    def for_run(cls, config: Config, env: Env, schedule: Schedule) -> "Ensemble":
+        return cls(config, env, schedule)
+
+    def __init__(self, config: Config, env: Env, schedule: Schedule | None = None, **overrides: Any):
         hp = config.ensemble or EnsembleHyper()
         known = {f.name for f in dataclasses.fields(hp)}
         unknown = set(overrides) - known
@@ -195,7 +172,7 @@ class Ensemble:
                 "(updates run after every vectorised env step)")
         self.updates_per_env_step = int(round(ups))
         period = max(2, round(1.0 / self.hp.holdout_fraction))
-        warmup_rows = math.ceil(config.min_replay / config.num_envs)
+        warmup_rows = (schedule or loop_schedule(config)).warmup_steps
         # Tiny buffers (the smoke budget) get short blocks, so the warm-up holds both kinds.
         self.holdout = Holdout(period, max(1, min(int(self.holdout_block), warmup_rows // period)))
         self.horizons = COMPOUNDING_HORIZONS
@@ -208,7 +185,7 @@ class Ensemble:
     def scaling(self, params: EnsembleParams) -> tuple[jax.Array, jax.Array]:
         """Shift and scale from standardised model outputs to raw targets ``[s' - s, r]``."""
         if self.normalize_targets:
-            return params.targets.mean, params.targets.std
+            return params.targets.mean, params.targets.scale
         return jnp.zeros(self.out_size), jnp.ones(self.out_size)
 
     def _bounded(self, weights: Any, out: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -239,14 +216,14 @@ class Ensemble:
         terminated = jnp.asarray(self.env.termination_fn(obs, action, next_obs), bool)
         return next_obs, next_obs, y[-1], terminated
 
-    # ----- training hooks ---------------------------------------------------------------------
+    # ----- the lifecycle ----------------------------------------------------------------------
     def init(self, key: jax.Array, obs_shape: tuple[int, ...], action_size: int) -> tuple[EnsembleParams, Any]:
         x = jnp.zeros((self.obs_size + action_size,))
         nets = jax.vmap(lambda k: self.net.init(k, x))(jax.random.split(key, self.members))
         weights = {"nets": nets,
                    "min_logvar": jnp.full((self.out_size,), self.hp.logvar_min_init, jnp.float32),
                    "max_logvar": jnp.full((self.out_size,), self.hp.logvar_max_init, jnp.float32)}
-        params = EnsembleParams(weights, Normalizer.create(obs_shape), Moments.create(self.out_size))
+        params = EnsembleParams(weights, Normalizer.create(obs_shape), RunningMoments.create(self.out_size))
         return params, self.tx.init(weights)
 
     def pretrain(self, params: EnsembleParams, opt: Any, norm: Normalizer, replay: rb.Replay,
@@ -260,8 +237,8 @@ class Ensemble:
         params, opt, _ = self._fit(params, opt, replay, key, self.hp.pretrain_steps)
         return params, opt
 
-    def train_step(self, params: EnsembleParams, opt: Any, norm: Normalizer, replay: rb.Replay,
-                   key: jax.Array, step: jax.Array) -> tuple[EnsembleParams, Any, dict]:
+    def fit(self, params: EnsembleParams, opt: Any, norm: Normalizer, replay: rb.Replay,
+            key: jax.Array, step: jax.Array) -> tuple[EnsembleParams, Any, dict]:
         """After one vectorised env step: add the new row to the target statistics, take the
         agent's current normaliser, then update.
 
@@ -349,7 +326,7 @@ class Ensemble:
         envs = jax.random.randint(k_env, (count,), 0, replay.num_envs)
         return rb.take(replay, rows, envs[:, None]), valid
 
-    def evaluate(self, params: EnsembleParams, norm: Normalizer, replay: rb.Replay, key: jax.Array) -> dict:
+    def metrics(self, params: EnsembleParams, norm: Normalizer, replay: rb.Replay, key: jax.Array) -> dict:
         """Model quality at the end of a log interval, on data the model never trained on.
 
         - ``model_nll``: held-out one-step NLL (nats per transition) of the ensemble's predictive
@@ -371,7 +348,7 @@ class Ensemble:
         shift, scale = self.scaling(params)
         y_raw = self._targets(batch)
         nll = mixture_nll(mean, logvar, (y_raw - shift) / scale).mean() + jnp.sum(jnp.log(scale))
-        err = (shift + scale * mean.mean(0) - y_raw) / params.targets.std
+        err = (shift + scale * mean.mean(0) - y_raw) / params.targets.scale
         train = self._sample_train(replay, k_train, (self.members, self.hp.batch_size))
         out = {"model_loss": self.loss(params.weights, params, train),
                "model_nll": jnp.where(any_held, nll, jnp.nan),

@@ -1,8 +1,9 @@
 """The paper's value-expansion estimators, as pure functions of one sample's time series.
 
 Every return that dimreturn computes -- critic expansion, actor expansion, Retrace, and their
-DQN counterparts -- is one of the two functions below; callers ``vmap`` them over a batch (and
-over particles). Equation labels refer to ``diminishing_return_value_expansion.tex``.
+DQN counterparts -- is :func:`n_step_return` or :func:`retrace_target`; every H-step critic
+target reaches the former through :func:`expansion_target`. Callers ``vmap`` them over a batch
+(and over particles). Equation labels refer to ``diminishing_return_value_expansion.tex``.
 
 Time indexing: step ``t`` of a series is the transition ``(s_t, a_t, r_t, s_{t+1})``;
 ``terminated[t]`` says that ``s_{t+1}`` is terminal. The reward of the terminal step counts;
@@ -100,3 +101,32 @@ def retrace_target(
     boot = jnp.where(alive & (c > 0), discounts[1:] * c * values, 0.0)
     corr = jnp.where(c[1:] > 0, discounts[1:H + 1] * c[1:] * (rewards[1:] - q_values), 0.0)
     return rewards[0] + jnp.sum(boot) + jnp.sum(corr)
+
+
+def expansion_target(
+    reward: jax.Array,
+    terminated: jax.Array,
+    rollout_rewards: jax.Array,
+    rollout_terminated: jax.Array,
+    bootstrap: jax.Array,
+    gamma: float | jax.Array,
+    rollout_entropies: jax.Array | None = None,
+) -> jax.Array:
+    """The H-step target of ``Q(s_0, a_0)``, tex ``eq:n_step_q``: a given first transition, then
+    ``H`` steps of the policy, then the bootstrap.
+
+    ``r_0 + sum_{t=1}^{H} gamma^t (r_t + e_t) + gamma^{H+1} bootstrap``, masked after a
+    termination (:func:`n_step_return` with ``T = H + 1`` and ``e_0 = 0``: ``a_0`` is given, not
+    drawn from the policy). The first transition ``(reward, terminated)`` is the replayed one for
+    the agents' critic targets (``eq:h_step_critic_loss``; DQN's H-step target) and the
+    simulator's step from a restored ``s_0`` for the Q3 analysis; the ``H`` steps
+    (``rollout_*``, ``[H]``) are model steps from ``s_1`` or, in the appendix-A check, the
+    replayed steps of a window. ``bootstrap``: ``V(s_{H+1})``. ``rollout_entropies``: the
+    steps' ``-alpha log pi(a_t|s_t)``; ``None`` for none (``alpha = 0``: DDPG, DQN). ``H = 0``
+    (empty rollout) is the one-step target ``r_0 + gamma V(s_1)`` (``eq:max_ent_critic_loss``).
+    """
+    rewards = jnp.concatenate([reward[None], rollout_rewards])
+    ended = jnp.concatenate([terminated[None], rollout_terminated])
+    entropies = (jnp.zeros_like(rewards) if rollout_entropies is None
+                 else jnp.concatenate([jnp.zeros((1,)), rollout_entropies]))
+    return n_step_return(rewards, entropies, ended, bootstrap, gamma)

@@ -1,7 +1,8 @@
-"""Dynamics models behind one protocol, and the one rollout that every expansion uses.
+"""The dynamics models that do not learn, the model registry, and the one rollout that every
+expansion uses.
 
-A model turns a replay entry into a rollout state (:meth:`start`) and steps it
-(:meth:`step`), returning the next state, observation, reward and termination. The
+A model (:class:`~dimreturn.contracts.DynamicsModel`) turns a replay entry into a rollout
+state (:meth:`start`) and steps it (:meth:`step`), returning the next state, observation, reward and termination. The
 **oracle** restarts the simulator from the stored snapshot, so its rollouts are the true
 dynamics (and differentiable: actor expansion back-propagates through the physics). The
 **ensemble** (``dimreturn.ensemble``) predicts from observations alone.
@@ -9,34 +10,68 @@ dynamics (and differentiable: actor expansion back-propagates through the physic
 
 from __future__ import annotations
 
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from dimreturn.config import Config
+from dimreturn.contracts import DynamicsModel, Schedule
 from dimreturn.envs.base import Env, tree_where
 
 # policy(obs, key) -> (action given to the model, entropy bonus -alpha log pi(a|obs))
 RolloutPolicy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
 
-class DynamicsModel(Protocol):
-    needs_snapshots: bool
+class Unlearned:
+    """The lifecycle of a model that does not learn: no parameters, nothing to fit or report."""
 
-    def start(self, snapshot: Any, obs: jax.Array, key: jax.Array) -> Any: ...
-
-    def step(self, params: Any, state: Any, action: jax.Array, key: jax.Array
-             ) -> tuple[Any, jax.Array, jax.Array, jax.Array]: ...
-
-
-class Oracle:
-    """The simulator itself, restarted from replay snapshots (auto-reset off)."""
-
-    needs_snapshots = True
+    learned = False
+    replay_fields: dict[str, bool] = {}
 
     def __init__(self, env: Env):
         self.env = env
+
+    @classmethod
+    def for_run(cls, config: Config, env: Env, schedule: Schedule) -> "Unlearned":
+        del config, schedule
+        return cls(env)
+
+    def init(self, key: jax.Array, obs_shape: tuple[int, ...], action_size: int) -> tuple[None, None]:
+        del key, obs_shape, action_size
+        return None, None
+
+    def pretrain(self, params: Any, opt: Any, norm: Any, replay: Any, key: jax.Array) -> tuple[Any, Any]:
+        del norm, replay, key
+        return params, opt
+
+    def fit(self, params: Any, opt: Any, norm: Any, replay: Any, key: jax.Array, step: jax.Array
+            ) -> tuple[Any, Any, dict]:
+        del norm, replay, key, step
+        return params, opt, {}
+
+    def metrics(self, params: Any, norm: Any, replay: Any, key: jax.Array) -> dict:
+        del params, norm, replay, key
+        return {}
+
+
+class NoModel(Unlearned):
+    """No model: the plain agents (H = 0) and Retrace, which expand over replayed data."""
+
+    needs_snapshots = False
+
+    def start(self, snapshot: Any, obs: jax.Array, key: jax.Array) -> Any:
+        raise TypeError("no dynamics model is configured (config.model is None)")
+
+    def step(self, params: Any, state: Any, action: jax.Array, key: jax.Array):
+        raise TypeError("no dynamics model is configured (config.model is None)")
+
+
+class Oracle(Unlearned):
+    """The simulator itself, restarted from replay snapshots (auto-reset off)."""
+
+    needs_snapshots = True
 
     def start(self, snapshot: Any, obs: jax.Array, key: jax.Array) -> Any:
         # Fresh simulator randomness per rollout (stochastic MinAtar games): each particle
@@ -47,6 +82,20 @@ class Oracle:
         del params, key
         nxt = self.env.step(state, action)
         return nxt, nxt.obs, nxt.reward, nxt.terminated
+
+
+#: ``config.model`` -> ``module:class`` of its :class:`DynamicsModel`, built by :func:`make`.
+#: Imported when used (the ensemble pulls in its networks and optimiser).
+MODELS = {None: "dimreturn.models:NoModel", "oracle": "dimreturn.models:Oracle",
+          "ensemble": "dimreturn.ensemble:Ensemble"}
+
+
+def make(config: Config, env: Env, schedule: Schedule) -> DynamicsModel:
+    """The model that ``config.model`` names, for a run of ``config`` on ``env`` (``cls.for_run``)."""
+    import importlib
+
+    module, name = MODELS[config.model].split(":")
+    return getattr(importlib.import_module(module), name).for_run(config, env, schedule)
 
 
 @struct.dataclass

@@ -1,4 +1,4 @@
-"""Networks as data, and the running observation normaliser.
+"""Networks as data, and the running statistics (the observation normaliser).
 
 Policy and critic follow the paper's appendix (two hidden layers of 256 ReLU units; the policy
 outputs a mean and a per-dimension standard deviation of a Gaussian squashed by tanh; the
@@ -71,31 +71,63 @@ def tanh_log_prob(mean: jax.Array, std: jax.Array, raw_action: jax.Array) -> jax
 
 
 @struct.dataclass
-class Normalizer:
-    """Running mean and variance of observations (parallel-axis update, Chan et al.)."""
+class RunningMoments:
+    """Running count, mean and sum of squared deviations of rows (parallel-axis update, Chan et al.).
+
+    One class for the two running statistics of a run: the observation normaliser of the agent
+    (:meth:`__call__`, :attr:`std`) and the ensemble's statistics of its training targets
+    (:attr:`scale`), which leave held-out rows out through per-row weights.
+    """
 
     count: jax.Array
     mean: jax.Array
     m2: jax.Array
 
     @classmethod
-    def create(cls, shape: Sequence[int]) -> "Normalizer":
+    def create(cls, shape: int | Sequence[int]) -> "RunningMoments":
         return cls(jnp.zeros(()), jnp.zeros(shape), jnp.zeros(shape))
 
-    def update(self, batch: jax.Array) -> "Normalizer":
-        n = batch.shape[0]
-        b_mean = batch.mean(0)
-        b_m2 = ((batch - b_mean) ** 2).sum(0)
+    def update(self, batch: jax.Array, weights: jax.Array | None = None) -> "RunningMoments":
+        """Add the rows of ``batch [N, ...]``; ``weights [N]`` (0 or 1) leave rows out.
+
+        Unweighted, every row counts and the batch's own mean is used as it is (the
+        observation normaliser's update); weighted, the counts are guarded against zero, since
+        a batch may be all held out.
+        """
+        if weights is None:
+            n = batch.shape[0]
+            b_mean = batch.mean(0)
+            b_m2 = ((batch - b_mean) ** 2).sum(0)
+            count = self.count + n
+            delta = b_mean - self.mean
+            mean = self.mean + delta * n / count
+            m2 = self.m2 + b_m2 + delta**2 * self.count * n / count
+            return RunningMoments(count, mean, m2)
+        n = weights.sum()
+        b_mean = (weights[:, None] * batch).sum(0) / jnp.maximum(n, 1.0)
+        b_m2 = (weights[:, None] * jnp.square(batch - b_mean)).sum(0)
         count = self.count + n
         delta = b_mean - self.mean
-        mean = self.mean + delta * n / count
-        m2 = self.m2 + b_m2 + delta**2 * self.count * n / count
-        return Normalizer(count, mean, m2)
+        mean = self.mean + delta * n / jnp.maximum(count, 1.0)
+        m2 = self.m2 + b_m2 + jnp.square(delta) * self.count * n / jnp.maximum(count, 1.0)
+        return RunningMoments(count, mean, m2)
 
     @property
     def std(self) -> jax.Array:
+        """The normaliser's standard deviation: 1 until two rows are in, never below ~1e-6."""
         var = jnp.where(self.count > 1, self.m2 / jnp.maximum(self.count, 1.0), 1.0)
         return jnp.sqrt(jnp.maximum(var, 1e-12)) + 1e-6
 
+    @property
+    def scale(self) -> jax.Array:
+        """Standard deviation; 1 for a (so far) constant dimension, as MBPO's StandardScaler."""
+        var = self.m2 / jnp.maximum(self.count, 1.0)
+        return jnp.where(var < 1e-12, 1.0, jnp.sqrt(jnp.maximum(var, 1e-12)))
+
     def __call__(self, obs: jax.Array) -> jax.Array:
+        """``obs`` standardised: ``(obs - mean) / std``."""
         return (obs - self.mean) / self.std
+
+
+#: The agent's running observation normaliser.
+Normalizer = RunningMoments

@@ -16,10 +16,8 @@ interval's start, where it stays (:meth:`Train.interval`); the other seeds run o
 
 from __future__ import annotations
 
-import math
 import os
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -28,9 +26,10 @@ import numpy as np
 import pandas as pd
 from flax import struct
 
-from dimreturn import envs, replay as rb
+from dimreturn import envs, models, replay as rb
 from dimreturn.checkpoint import Checkpoint
 from dimreturn.config import Config
+from dimreturn.contracts import SNAPSHOT_FIELDS, Agent, DynamicsModel, Schedule, schedule
 from dimreturn.envs.base import Env, EnvState, tree_where
 from dimreturn.models import Oracle
 from dimreturn.networks import Normalizer
@@ -46,7 +45,9 @@ _REASON = dict(enumerate(DIVERGENCE_REASONS, 1))
 
 @struct.dataclass
 class RunnerState:
-    agent: Any
+    agent: Any  # the agent's state
+    model: Any  # the dynamics model's parameters (None for the oracle and for no model)
+    model_opt: Any  # their optimiser state
     norm: Normalizer
     replay: rb.Replay
     env_state: EnvState  # [num_envs]
@@ -57,37 +58,7 @@ class RunnerState:
     terminated_at: jax.Array  # int32 step of the first non-finite update, -1 while alive
 
 
-@dataclass(frozen=True)
-class Schedule:
-    warmup_steps: int  # vectorised env steps with the uniform policy
-    steps_per_interval: int  # vectorised env steps per log interval
-    updates_per_step: int  # gradient updates per vectorised env step
-    num_intervals: int
-
-    def interval_end(self, i: int, num_envs: int) -> int:
-        return (self.warmup_steps + (i + 1) * self.steps_per_interval) * num_envs
-
-
-def schedule(config: Config) -> Schedule:
-    n = config.num_envs
-    warmup = math.ceil(config.min_replay / n)
-    per = max(1, (config.total_steps - warmup * n) // (n * config.num_evals))
-    ups = n * (config.continuous or config.dqn).updates_per_step
-    return Schedule(warmup, per, ups, config.num_evals)
-
-
-def make_model(config: Config, env: Env):
-    if config.model is None:
-        # Retrace and the plain agents need no model.
-        return None
-    if config.model == "oracle":
-        return Oracle(env)
-    from dimreturn.ensemble import Ensemble  # the learned model
-
-    return Ensemble(config, env)
-
-
-def make_agent(config: Config, env: Env, model):
+def make_agent(config: Config, env: Env, model: DynamicsModel) -> Agent:
     if config.agent == "dqn":
         from dimreturn.dqn import DQNAgent
 
@@ -104,13 +75,13 @@ class Train:
         self.config = config
         self.env = env or envs.make(config.env, action_repeat=config.action_repeat,
                                     episode_length=config.episode_length)
-        self.model = make_model(config, self.env)
+        self.schedule: Schedule = schedule(config)
+        self.model: DynamicsModel = models.make(config, self.env, self.schedule)
         self.agent = make_agent(config, self.env, self.model)
-        self.schedule = schedule(config)
         self.capacity = max(1, config.max_replay // config.num_envs)
 
     @property
-    def agent(self):
+    def agent(self) -> Agent:
         return self._agent
 
     @agent.setter
@@ -121,21 +92,46 @@ class Train:
         self._agent_update = jax.jit(agent.update)
 
     # ----- pieces of one seed ---------------------------------------------------------------
-    def _row(self, state: EnvState, action, extras, nxt: EnvState) -> dict:
+    @property
+    def replay_fields(self) -> dict[str, bool]:
+        """The snapshots a replay row keeps (:data:`~dimreturn.contracts.SNAPSHOT_FIELDS`): those
+        that the agent's targets or the model's metrics ask for, and the snapshot of ``s`` that
+        the Q3 analysis restarts the simulator from."""
+        q3 = self.config.target_analysis is not None
+        return {name: bool(self.agent.replay_fields.get(name, False) or self.model.replay_fields.get(name, False)
+                           or (q3 and name == "snapshot")) for name in SNAPSHOT_FIELDS}
+
+    def row(self, state: EnvState, action, extras, nxt: EnvState) -> dict:
+        """The replay row of one vectorised env step ``state -> nxt``: the transition, the agent's
+        ``extras`` of the action, and the snapshots of :attr:`replay_fields`."""
         row = dict(obs=state.obs, action=action, reward=nxt.reward, next_obs=nxt.obs,
                    terminated=nxt.terminated, truncated=nxt.truncated, **extras)
-        fields = getattr(self.agent, "replay_fields", {})
-        if fields.get("snapshot"):
+        fields = self.replay_fields
+        if fields["snapshot"]:
             row["snapshot"] = jax.vmap(self.env.snapshot)(state)
-        if fields.get("next_snapshot"):
+        if fields["next_snapshot"]:
             row["next_snapshot"] = jax.vmap(self.env.snapshot)(nxt)
         return row
 
-    def _env_step(self, rs: RunnerState, action, extras, key) -> tuple[RunnerState, dict, jax.Array, jax.Array]:
-        """Step all envs, build the replay row, reset finished episodes."""
-        n = self.config.num_envs
+    def empty_replay(self, env_state: EnvState, key: jax.Array, capacity: int) -> rb.Replay:
+        """An empty replay of ``capacity`` rows laid out as :meth:`row`, from shapes alone (no
+        second copy of the simulator to compile); ``env_state``: the envs ``[num_envs]``."""
+        n = env_state.obs.shape[0]
+
+        def row_of(state, k):
+            action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k, n))
+            return self.row(state, action, extras, jax.vmap(self.env.step)(state, action))
+
+        shapes = jax.eval_shape(row_of, env_state, key)
+        return rb.init(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes), capacity)
+
+    def env_step(self, rs: RunnerState, action, extras, key) -> tuple[RunnerState, dict, jax.Array, jax.Array]:
+        """Step all envs, store the replay row, reset finished episodes (the collection step of
+        training and of the appendix-A check); ``key``: the resets'. Returns the new state, the
+        row, the summed return of the episodes that ended and how many ended."""
+        n = rs.ep_return.shape[0]
         nxt = jax.vmap(self.env.step)(rs.env_state, action)
-        row = self._row(rs.env_state, action, extras, nxt)
+        row = self.row(rs.env_state, action, extras, nxt)
         done = nxt.terminated | nxt.truncated
         # A fresh start for every env whose episode ended. Most steps end none: then the resets
         # are skipped (a real branch for one seed; under the seed vmap both sides run).
@@ -154,16 +150,14 @@ class Train:
         n = self.config.num_envs
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, n))
         agent = self.agent.init(k_agent, self.env.obs_shape)
-        # The replay's row layout, from shapes alone (no second copy of the simulator to compile).
-        def row_of(state, k):
-            action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k, n))
-            return self._row(state, action, extras, jax.vmap(self.env.step)(state, action))
-
-        shapes = jax.eval_shape(row_of, env_state, k_row)
-        example = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        # The model's key is the third of a three-way split of the agent's: where the continuous
+        # agents drew it while the model's parameters were part of their state (every record's
+        # initial model follows from it).
+        model, model_opt = self.model.init(jax.random.split(k_agent, 3)[2], self.env.obs_shape,
+                                           self.env.action_size)
         return RunnerState(
-            agent=agent, norm=Normalizer.create(self.env.obs_shape),
-            replay=rb.init(example, self.capacity), env_state=env_state,
+            agent=agent, model=model, model_opt=model_opt, norm=Normalizer.create(self.env.obs_shape),
+            replay=self.empty_replay(env_state, k_row, self.capacity), env_state=env_state,
             ep_return=jnp.zeros(n), key=key, step=jnp.int32(0),
             reason=jnp.int32(0), terminated_at=jnp.int32(-1))
 
@@ -174,14 +168,21 @@ class Train:
         def body(rs, _):
             key, k_act, k_reset = jax.random.split(rs.key, 3)
             action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k_act, n))
-            rs, _, _, _ = self._env_step(rs.replace(key=key), action, extras, k_reset)
+            rs, _, _, _ = self.env_step(rs.replace(key=key), action, extras, k_reset)
             return rs, None
 
         rs, _ = jax.lax.scan(body, rs, None, length=self.schedule.warmup_steps)
-        if hasattr(self.agent, "pretrain"):
+        if self._draws_model_keys:
             key, k = jax.random.split(rs.key)
-            rs = rs.replace(agent=self.agent.pretrain(rs.agent, rs.norm, rs.replay, k), key=key)
+            model, model_opt = self.model.pretrain(rs.model, rs.model_opt, rs.norm, rs.replay, k)
+            rs = rs.replace(model=model, model_opt=model_opt, key=key)
         return rs
+
+    @property
+    def _draws_model_keys(self) -> bool:
+        """Whether the loop draws keys for the model's pretraining and interval metrics
+        (:attr:`dimreturn.contracts.Agent.draws_model_keys`; always for a learned model)."""
+        return self.model.learned or self.agent.draws_model_keys
 
     def _update(self, rs: RunnerState, key: jax.Array):
         """One gradient update with divergence detection: a non-finite seed is recorded.
@@ -199,7 +200,7 @@ class Train:
         every update (``tree_where``) keeps both alive in the loop, so XLA copies the carried
         weights at each update.
         """
-        new, metrics = self._agent_update(rs.agent, rs.norm, rs.replay, key, rs.step)
+        new, metrics = self._agent_update(rs.agent, rs.model, rs.norm, rs.replay, key, rs.step)
         loss_ok = all_finite([v for k, v in metrics.items() if k.endswith("_loss")])
         grad_ok = all_finite([v for k, v in metrics.items() if "_grad_" in k])
         reason = jnp.where(~loss_ok, 1, jnp.where(~grad_ok, 2, 0))
@@ -239,14 +240,14 @@ class Train:
         """One log interval of one seed: collect + update, then evaluate; metrics averaged.
 
         A seed that has diverged (in this interval or before) gets back, at the interval's end,
-        the agent it had at its start: the agent of a diverged seed is the one from the start of
+        the agent and model it had at its start: the agent of a diverged seed is the one from the start of
         the interval it diverged in, at every interval's end and in the final state (finite,
         whatever its updates produced after the divergence). Its metrics count only up to its
         last finite update, and its curves end at the divergence (:meth:`collect`).
         """
         n = self.config.num_envs
         sch = self.schedule
-        agent_at_start = rs.agent
+        at_start = (rs.agent, rs.model, rs.model_opt)
 
         def update_body(carry, k):
             rs, acc, count = carry
@@ -259,12 +260,11 @@ class Train:
             key, k_act, k_reset, k_upd = jax.random.split(rs.key, 4)
             action, extras = jax.vmap(lambda o, kk: self.agent.act(rs.agent, rs.norm, o, kk, rs.step))(
                 rs.env_state.obs, jax.random.split(k_act, n))
-            rs, _, finished, done = self._env_step(rs.replace(key=key), action, extras, k_reset)
-            if hasattr(self.agent, "model_step") and getattr(self.agent, "learned_model", False):
+            rs, _, finished, done = self.env_step(rs.replace(key=key), action, extras, k_reset)
+            if self.model.learned:
                 k_upd, k_model = jax.random.split(k_upd)
-                model_state, model_metrics = self.agent.model_step(rs.agent, rs.norm, rs.replay, k_model, rs.step)
-                rs = rs.replace(agent=model_state)
-                del model_metrics  # the model reports its quality through interval_metrics
+                model, model_opt, _ = self.model.fit(rs.model, rs.model_opt, rs.norm, rs.replay, k_model, rs.step)
+                rs = rs.replace(model=model, model_opt=model_opt)
             (rs, acc, count), _ = jax.lax.scan(update_body, (rs, acc, count),
                                                jax.random.split(k_upd, sch.updates_per_step))
             return (rs, acc, count, ret_sum + finished, ep_count + done), None
@@ -272,17 +272,18 @@ class Train:
         zero = jax.tree_util.tree_map(jnp.zeros_like, self._metric_template(rs))
         init = (rs, zero, jnp.zeros(()), jnp.zeros(()), jnp.zeros(()))
         (rs, acc, count, ret_sum, ep_count), _ = jax.lax.scan(step_body, init, None, length=sch.steps_per_interval)
-        rs = rs.replace(agent=tree_where(rs.reason == 0, rs.agent, agent_at_start))
+        agent, model, model_opt = tree_where(rs.reason == 0, (rs.agent, rs.model, rs.model_opt), at_start)
+        rs = rs.replace(agent=agent, model=model, model_opt=model_opt)
         metrics = jax.tree_util.tree_map(lambda a: a / jnp.maximum(count, 1.0), acc)
         metrics = {k: jnp.where(count > 0, v, jnp.nan) for k, v in metrics.items()}
         key, k_eval = jax.random.split(rs.key)
         rs = rs.replace(key=key)
         metrics["eval_return"] = self.evaluate(rs, k_eval)
         metrics["train_return"] = jnp.where(ep_count > 0, ret_sum / jnp.maximum(ep_count, 1.0), jnp.nan)
-        if hasattr(self.agent, "interval_metrics"):
+        if self._draws_model_keys:
             key, k = jax.random.split(rs.key)
             rs = rs.replace(key=key)
-            metrics.update(self.agent.interval_metrics(rs.agent, rs.norm, rs.replay, k))
+            metrics.update(self.model.metrics(rs.model, rs.norm, rs.replay, k))
         if self.config.target_analysis is not None:  # Q3: the target distributions at this checkpoint
             from dimreturn import target_analysis
 
@@ -294,7 +295,7 @@ class Train:
         return rs, metrics
 
     def _metric_template(self, rs: RunnerState) -> dict:
-        _, metrics = jax.eval_shape(self._agent_update, rs.agent, rs.norm, rs.replay, rs.key, rs.step)
+        _, metrics = jax.eval_shape(self._agent_update, rs.agent, rs.model, rs.norm, rs.replay, rs.key, rs.step)
         return {k: jnp.zeros(v.shape, v.dtype) for k, v in metrics.items()}
 
     # ----- the whole run ---------------------------------------------------------------------

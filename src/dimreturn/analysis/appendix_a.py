@@ -6,7 +6,7 @@ expansion (``eq:n_step_q``). The unit tests check the identity on random numbers
 checks it on the real thing: windows of ``H + 1`` consecutive transitions sampled from a replay
 buffer (:mod:`dimreturn.replay`) that a SAC agent filled by acting in the simulator, with the
 agent's own critic, policy and temperature, through the library's own estimators
-(:func:`~dimreturn.estimators.retrace_target`, :func:`~dimreturn.estimators.n_step_return`).
+(:func:`~dimreturn.estimators.retrace_target`, :func:`~dimreturn.estimators.expansion_target`).
 
 Single-sample form: the identity is exact sample by sample when ``V(s_t)`` for ``t = 1..H`` is
 evaluated at the replayed (policy-sampled) action, ``V(s_t) = Q(s_t, a_t) - alpha log pi(a_t|s_t)``
@@ -33,8 +33,7 @@ import pandas as pd
 
 from dimreturn import replay as rb
 from dimreturn.config import Config
-from dimreturn.envs.base import tree_where
-from dimreturn.estimators import n_step_return, retrace_target
+from dimreturn.estimators import expansion_target, retrace_target
 from dimreturn.networks import Normalizer, tanh_log_prob
 
 #: Behaviour policies of the two data sets.
@@ -43,7 +42,10 @@ ON_POLICY, UNIFORM = "on-policy (mu = pi)", "off-policy (uniform warm-up mu)"
 
 def _collect(train, agent_state, norm, key, num_envs: int, steps: int, on_policy: bool) -> rb.Replay:
     """``steps`` vectorised env steps of ``num_envs`` envs into a fresh replay, acting with the
-    agent's policy (``on_policy``) or the uniform warm-up policy; finished episodes reset."""
+    agent's policy (``on_policy``) or the uniform warm-up policy: the training loop's own
+    collection step (:meth:`~dimreturn.train.Train.env_step`), which resets finished episodes."""
+    from dimreturn.train import RunnerState
+
     env, agent = train.env, train.agent
 
     def behaviour(obs, k):
@@ -52,28 +54,21 @@ def _collect(train, agent_state, norm, key, num_envs: int, steps: int, on_policy
         pick = lambda a, b: jnp.where(on_policy, a, b)  # noqa: E731  (one program for both)
         return pick(policy_action, uniform_action), jax.tree_util.tree_map(pick, policy_extras, uniform_extras)
 
-    def row(state, action, extras, nxt):
-        return dict(obs=state.obs, action=action, reward=nxt.reward, next_obs=nxt.obs,
-                    terminated=nxt.terminated, truncated=nxt.truncated, **extras)
-
-    def body(carry, k):
-        state, replay = carry
+    def body(rs, k):
         k_act, k_reset = jax.random.split(k)
-        action, extras = jax.vmap(behaviour)(state.obs, jax.random.split(k_act, num_envs))
-        nxt = jax.vmap(env.step)(state, action)
-        replay = rb.add(replay, row(state, action, extras, nxt))
-        fresh = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-        state = jax.vmap(tree_where)(nxt.terminated | nxt.truncated, fresh, nxt)
-        return (state, replay), None
+        action, extras = jax.vmap(behaviour)(rs.env_state.obs, jax.random.split(k_act, num_envs))
+        rs, _, _, _ = train.env_step(rs, action, extras, k_reset)
+        return rs, None
 
     k_reset, k_example, k_steps = jax.random.split(key, 3)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-    shapes = jax.eval_shape(lambda s, k: row(s, *jax.vmap(behaviour)(s.obs, jax.random.split(k, num_envs)),
-                                             jax.vmap(env.step)(s, jnp.zeros((num_envs, env.action_size)))),
-                            state, k_example)
-    replay = rb.init(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes), steps)
-    (_, replay), _ = jax.lax.scan(body, (state, replay), jax.random.split(k_steps, steps))
-    return replay
+    # The agent acts with ``norm`` held fixed; the loop's normaliser (rs.norm) is not read.
+    rs = RunnerState(agent=agent_state, model=None, model_opt=None, norm=norm,
+                     replay=train.empty_replay(state, k_example, steps), env_state=state,
+                     ep_return=jnp.zeros(num_envs), key=k_steps, step=jnp.int32(0), reason=jnp.int32(0),
+                     terminated_at=jnp.int32(-1))
+    rs, _ = jax.lax.scan(body, rs, jax.random.split(k_steps, steps))
+    return rs.replay
 
 
 def _targets(agent, agent_state, norm, windows, key, gamma: float, lam: float):
@@ -83,18 +78,19 @@ def _targets(agent, agent_state, norm, windows, key, gamma: float, lam: float):
     H = windows["reward"].shape[1] - 1
     nobs = norm(windows["obs"][:, 1:])  # s_1..s_H
     q = agent.critic_net.apply(params.target_critic, nobs, windows["action"][:, 1:]).min(-1)
-    mean, std = agent._dist(params.policy, nobs)
+    mean, std = agent.dist(params.policy, nobs)
     log_pi = tanh_log_prob(mean, std, windows["raw_action"][:, 1:])
     traces = jnp.exp(jnp.minimum(0.0, log_pi - windows["log_prob"][:, 1:]))
     alpha = agent.alpha(params)
     v_replayed = q - alpha * log_pi  # V(s_t) at the replayed action, t = 1..H
-    v_last = agent._value(params, params.target_critic, norm, windows["next_obs"][:, H], key)  # V(s_{H+1})
+    v_last = agent.value(params, params.target_critic, norm, windows["next_obs"][:, H], key)  # V(s_{H+1})
     values = jnp.concatenate([v_replayed, v_last[:, None]], axis=1)
     term, trunc = windows["terminated"], windows["truncated"]
     retrace = jax.vmap(retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
         windows["reward"], q, values, traces, term, trunc, gamma, lam)
-    entropies = jnp.concatenate([jnp.zeros_like(log_pi[:, :1]), -alpha * log_pi], axis=1)
-    n_step = jax.vmap(n_step_return, (0, 0, 0, 0, None))(windows["reward"], entropies, term, v_last, gamma)
+    # eq:n_step_q over the window: the replayed first transition, then its H replayed steps.
+    n_step = jax.vmap(expansion_target, (0, 0, 0, 0, 0, None, 0))(
+        windows["reward"][:, 0], term[:, 0], windows["reward"][:, 1:], term[:, 1:], v_last, gamma, -alpha * log_pi)
     return retrace, n_step, jnp.prod(traces, axis=1), term.any(axis=1), trunc[:, :H].any(axis=1)
 
 

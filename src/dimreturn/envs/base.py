@@ -53,6 +53,9 @@ class Env:
     def reset(self, key: jax.Array) -> EnvState:
         raise NotImplementedError
 
+    def prepare_restore(self) -> None:
+        """Build, outside any trace, what :meth:`restore` reads (nothing here)."""
+
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """One agent step: ``action_repeat`` simulator steps with the same action, rewards summed.
 
@@ -207,6 +210,11 @@ class SimulatorEnv(Env):
         self.layout = SnapshotLayout(transition, lambda: self._reset_sim(key), key, action)
         sim = jax.tree_util.tree_unflatten(self.layout.treedef, self.layout.shapes)
         self.obs_shape = tuple(jax.eval_shape(self._observe, sim).shape)
+
+    def prepare_restore(self) -> None:
+        """Build the snapshot template now: built lazily inside the first traced restore, it
+        would be cached as tracers of that trace (a leak on the next one)."""
+        self.layout.template
 
     @property
     def snapshot_size(self) -> int:
