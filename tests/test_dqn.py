@@ -21,7 +21,6 @@ import pytest
 from dimreturn import envs, replay as rb
 from dimreturn.config import Config
 from dimreturn.dqn import PatchConv, greedy_retrace_target, greedy_traces
-from dimreturn.estimators import expansion_target
 from dimreturn.records import DQN_METRICS
 from dimreturn.train import Train
 from programs import compiled_program
@@ -47,26 +46,6 @@ def test_patch_conv_is_flax_conv():
     ref = nn.Conv(16, (3, 3), strides=1, padding="VALID").apply(params, x)
     np.testing.assert_allclose(ours.apply(params, x), ref, atol=1e-5)
     assert ref.shape == (2, 3, 8, 8, 16)
-
-
-def test_expansion_target_by_hand():
-    v_last = f32(0.5, 3.0, -1.0).max()  # DQN's bootstrap max_a Q'(s_{H+1}, a) = 3
-    empty, none = jnp.zeros((0,)), jnp.zeros((0,), bool)
-    # H = 0 is the DQN target r + gamma max_a Q'(s', a); a terminal s' bootstraps nothing.
-    assert float(expansion_target(f32(1.0)[0], b(False)[0], empty, none, v_last, G)) == pytest.approx(1 + G * 3)
-    assert float(expansion_target(f32(1.0)[0], b(True)[0], empty, none, v_last, G)) == pytest.approx(1.0)
-    # H = 3, no termination.
-    y = expansion_target(f32(1.0)[0], b(False)[0], f32(0.0, 2.0, 1.0), b(False, False, False), v_last, G)
-    assert float(y) == pytest.approx(1 + G**2 * 2 + G**3 * 1 + G**4 * 3)
-    # With entropy bonuses of the model steps (SAC): they count from step 1 on, never for a_0.
-    y = expansion_target(f32(1.0)[0], b(False)[0], f32(0.0, 2.0, 1.0), b(False, False, False), v_last, G,
-                         f32(0.5, 0.25, 0.125))
-    assert float(y) == pytest.approx(1 + G * 0.5 + G**2 * 2.25 + G**3 * 1.125 + G**4 * 3)
-    # Termination at the second model step: its reward counts, nothing after it (junk and a NaN
-    # bootstrap, as a simulator run on past its end could give, never reach the target).
-    y = expansion_target(f32(1.0)[0], b(False)[0], f32(0.0, 2.0, 100.0), b(False, True, True),
-                         f32(NAN, 0.0, 0.0).max(), G)
-    assert float(y) == pytest.approx(1 + G**2 * 2)
 
 
 def test_greedy_traces_cut_at_the_first_non_greedy_action():

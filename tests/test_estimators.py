@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from dimreturn.estimators import alive_mask, n_step_return, retrace_target
+from dimreturn.estimators import alive_mask, expansion_target, n_step_return, retrace_target
 
 F, T = False, True
 
@@ -107,3 +107,34 @@ def test_on_policy_retrace_equals_n_step_target(H, seed, gamma, alpha, p_term):
     ent = np.concatenate([[0.0], -alpha * logp]).astype(np.float32)
     ns = n_step_return(jnp.array(r), jnp.array(ent), jnp.array(term), jnp.float32(v_last), gamma)
     np.testing.assert_allclose(float(rt), float(ns), rtol=2e-5, atol=2e-5)
+
+
+def _f32(*x):
+    return jnp.asarray(x, jnp.float32)
+
+
+def _b(*x):
+    return jnp.asarray(x, bool)
+
+
+_G = 0.9
+
+
+def test_expansion_target_by_hand():
+    v_last = _f32(0.5, 3.0, -1.0).max()  # DQN's bootstrap max_a Q'(s_{H+1}, a) = 3
+    empty, none = jnp.zeros((0,)), jnp.zeros((0,), bool)
+    # H = 0 is the DQN target r + gamma max_a Q'(s', a); a terminal s' bootstraps nothing.
+    assert float(expansion_target(_f32(1.0)[0], _b(False)[0], empty, none, v_last, _G)) == pytest.approx(1 + _G * 3)
+    assert float(expansion_target(_f32(1.0)[0], _b(True)[0], empty, none, v_last, _G)) == pytest.approx(1.0)
+    # H = 3, no termination.
+    y = expansion_target(_f32(1.0)[0], _b(False)[0], _f32(0.0, 2.0, 1.0), _b(False, False, False), v_last, _G)
+    assert float(y) == pytest.approx(1 + _G**2 * 2 + _G**3 * 1 + _G**4 * 3)
+    # With entropy bonuses of the model steps (SAC): they count from step 1 on, never for a_0.
+    y = expansion_target(_f32(1.0)[0], _b(False)[0], _f32(0.0, 2.0, 1.0), _b(False, False, False), v_last, _G,
+                         _f32(0.5, 0.25, 0.125))
+    assert float(y) == pytest.approx(1 + _G * 0.5 + _G**2 * 2.25 + _G**3 * 1.125 + _G**4 * 3)
+    # Termination at the second model step: its reward counts, nothing after it (junk and a NaN
+    # bootstrap, as a simulator run on past its end could give, never reach the target).
+    y = expansion_target(_f32(1.0)[0], _b(False)[0], _f32(0.0, 2.0, 100.0), _b(False, True, True),
+                         _f32(float('nan'), 0.0, 0.0).max(), _G)
+    assert float(y) == pytest.approx(1 + _G**2 * 2)
