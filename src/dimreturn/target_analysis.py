@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from dimreturn import replay as rb
 from dimreturn.config import TargetAnalysis
-from dimreturn.estimators import expansion_target
+from dimreturn.estimators import n_step_return
 from dimreturn.models import Oracle, rollout
 
 
@@ -47,8 +47,10 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
     k_roll = key
     n = batch["obs"].shape[0]
 
-    def policy(obs, k):  # the current policy (DDPG: its mean)
-        return agent.policy_action(params, norm(obs), k)
+    def policy(obs, k):
+        a, ent = agent.target_action(params, norm(obs), k) if agent.sac else (
+            jnp.tanh(agent.policy_net.apply(params.policy, norm(obs))), jnp.zeros(()))
+        return a, ent
 
     def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
         return agent.value(params, params.target_critic, norm, obs, k)
@@ -63,16 +65,17 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
         """Q^H(s, a) for every H in spec.horizons, one particle."""
         k_start, k_ro, k_v = jax.random.split(k, 3)
         s1, obs1, r0, d0 = first_step(snapshot, action, k_start)
-        # Steps 1..max(H)-1 of the policy (none when max(H) = 1: an empty rollout).
-        ro = rollout(oracle, None, s1, obs1, policy, max_h - 1, k_ro, done=d0)
+        ro = rollout(oracle, None, s1, obs1, policy, max_h - 1, k_ro, done=d0) if max_h > 1 else None
         out = []
         for h in spec.horizons:
             if h == 0:  # Q^0 := Q^pi, the critic itself: filled in by per_sample
                 out.append(jnp.zeros(()))
                 continue
-            boot = value(ro.obs[h - 1], jax.random.fold_in(k_v, h))  # V(s_h); ro.obs[0] is s_1
-            out.append(expansion_target(r0, d0, ro.rewards[:h - 1], ro.terminated[:h - 1], boot, gamma,
-                                        ro.entropies[:h - 1]))
+            rewards = jnp.concatenate([r0[None], ro.rewards[:h - 1]]) if h > 1 else r0[None]
+            ents = jnp.concatenate([jnp.zeros((1,)), ro.entropies[:h - 1]]) if h > 1 else jnp.zeros((1,))
+            terms = jnp.concatenate([d0[None], ro.terminated[:h - 1]]) if h > 1 else d0[None]
+            s_h = ro.obs[h - 1] if h > 1 else obs1
+            out.append(n_step_return(rewards, ents, terms, value(s_h, jax.random.fold_in(k_v, h)), gamma))
         return jnp.stack(out)
 
     def monte_carlo(snapshot, action, k):
@@ -80,7 +83,9 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
         k_start, k_ro = jax.random.split(k)
         s1, obs1, r0, d0 = first_step(snapshot, action, k_start)
         ro = rollout(oracle, None, s1, obs1, policy, spec.mc_horizon - 1, k_ro, done=d0)
-        return expansion_target(r0, d0, ro.rewards, ro.terminated, jnp.zeros(()), gamma, ro.entropies)
+        return n_step_return(jnp.concatenate([r0[None], ro.rewards]),
+                             jnp.concatenate([jnp.zeros((1,)), ro.entropies]),
+                             jnp.concatenate([d0[None], ro.terminated]), jnp.zeros(()), gamma)
 
     def per_sample(obs, snapshot, action, k):
         k_t, k_mc = jax.random.split(k)
