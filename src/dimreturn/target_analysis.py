@@ -48,12 +48,12 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
     n = batch["obs"].shape[0]
 
     def policy(obs, k):
-        a, ent = agent._target_action(params, norm(obs), k) if agent.sac else (
+        a, ent = agent.target_action(params, norm(obs), k) if agent.sac else (
             jnp.tanh(agent.policy_net.apply(params.policy, norm(obs))), jnp.zeros(()))
         return a, ent
 
     def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
-        return agent._value(params, params.target_critic, norm, obs, k)
+        return agent.value(params, params.target_critic, norm, obs, k)
 
     def first_step(snapshot, action, k):
         """The replayed action from the restored s, then the policy (state, obs, r_0, d_0)."""
