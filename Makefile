@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 BUDGET ?= quick
 RESULTS ?= results
-STAMP := $(VENV)/.installed-$(shell cat environment.lock pyproject.toml | sha1sum | cut -c1-12)
+STAMP := $(VENV)/.installed-$(shell cat environment.lock installer.lock pyproject.toml | sha1sum | cut -c1-12)
 
 export JAX_PLATFORMS ?= cpu
 export PYTHONHASHSEED := 0
@@ -15,10 +15,13 @@ export MPLBACKEND := Agg
 
 venv: $(STAMP)
 
-$(STAMP): environment.lock pyproject.toml
+# pip installs the pinned installer (installer.lock), which installs the pinned packages with their
+# bytecode compiled (a process that imports jax and brax without it takes seconds more each time).
+$(STAMP): environment.lock installer.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r environment.lock
-	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r installer.lock
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode --require-hashes --no-deps -r environment.lock
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode --no-deps --no-build-isolation -e .
 	@rm -f $(VENV)/.installed-*; touch $@
 
 # Execute every notebook at BUDGET with papermill (the results store makes this incremental), then render.
@@ -37,7 +40,7 @@ unit: $(STAMP)
 
 # Regenerate environment.lock from pyproject.toml (needs network to the package registry).
 lock:
-	@test -x .venv-lock/bin/uv || ($(PYTHON) -m venv .venv-lock && .venv-lock/bin/pip install --quiet uv)
+	@test -x .venv-lock/bin/uv || ($(PYTHON) -m venv .venv-lock && .venv-lock/bin/pip install --quiet --require-hashes --no-deps -r installer.lock)
 	.venv-lock/bin/uv pip compile pyproject.toml --extra dev --python-version 3.11 --generate-hashes -o environment.lock
 
 clean-book:
