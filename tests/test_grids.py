@@ -20,7 +20,7 @@ EXPECTED = {
     ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 1 * (1 + 2 * 2),
     ("dqn_main", "smoke"): 2 * (1 + 2 * 1),
     ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 1,
-    ("sac_particles", "smoke"): 1 + 4 * 1,
+    ("sac_particles", "smoke"): 1 + 2 * 1,
     ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 1),
     ("discount", "smoke"): 2 * (1 + 2 * 1),
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
@@ -82,9 +82,11 @@ def test_smoke_caps_the_particles_and_says_so():
     grid = GRIDS["sac_particles"]
     assert {c.particles for c in grid.configs("smoke") if c.horizon} == {2}
     assert grid.particles_at("smoke") == {m: 2 for m in grid.particles}
-    assert ("sac_particles at smoke: particles per target 2 for ce-oracle, 2 for ce-ensemble, 2 for ae-oracle, "
-            "2 for ae-ensemble (the paper has 30 for ce-oracle, 30 for ce-ensemble, 10 for ae-oracle, "
-            "10 for ae-ensemble)") in grid.dropped("smoke")
+    assert ("sac_particles at smoke: particles per target 2 for ce-oracle, 2 for ae-ensemble (the paper has "
+            "30 for ce-oracle, 10 for ae-ensemble)") in grid.dropped("smoke")
+    # the particles in the critic's target and in the actor's objective, each through one model
+    assert {(c.expansion, c.model) for c in grid.configs("smoke") if c.horizon} == {("critic", "oracle"),
+                                                                                     ("actor", "ensemble")}
 
 
 def test_discount_grid_gammas_and_shared_points():
@@ -162,7 +164,8 @@ def test_smaller_budgets_are_subsets_of_the_paper_grid(name):
 
 
 def test_smoke_keeps_every_method_code_path():
-    for name in ("sac_main", "ddpg_main", "dqn_main", "sac_particles"):
+    # (sac_particles: the particle code paths, test_smoke_caps_the_particles_and_says_so)
+    for name in ("sac_main", "ddpg_main", "dqn_main"):
         grid = GRIDS[name]
         assert {c.method for c in grid.configs("smoke")} == {c.method for c in grid.configs("paper")}, name
 

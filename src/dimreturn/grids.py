@@ -285,13 +285,17 @@ def _grids() -> dict[str, Grid]:
                # oracle's stored key is exercised too.
                scopes={"smoke": Scope(envs=("breakout", "freeway"), horizons=SMOKE_HORIZONS),
                        "quick": _QUICK["dqn_main"]})
-    # smoke: two particles run the averaging over particles; at 10, actor expansion's backward
-    # pass through the simulator made it the longest run of the book. quick: critic expansion
-    # through the oracle at the horizons where the single-particle runs flatten out.
+    # smoke: two particles run the averaging over particles, once in the critic's target and once
+    # in the actor's objective; the particle axis is the same vmap whatever the model, so one
+    # model each (the two cheapest of the four programs) runs every code path. At 10 particles,
+    # actor expansion's backward pass through the simulator made it the longest run of the book.
+    # quick: the baseline only (the cost table prices the particle cells out).
     particles = Grid("sac_particles", "fig:sac_particles", ("sac",), CONTINUOUS_ENVS,
                      ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble"), PAPER_HORIZONS,
                      particles={"ce-oracle": 30, "ce-ensemble": 30, "ae-oracle": 10, "ae-ensemble": 10},
-                     scopes={"smoke": _smoke_scope(particles=2),
+                     scopes={"smoke": Scope(cells={"inverted_pendulum": {"ce-oracle": SMOKE_HORIZONS,
+                                                                         "ae-ensemble": SMOKE_HORIZONS}},
+                                            particles=2),
                              "quick": _QUICK["sac_particles"]})
     discount = Grid("discount", "fig:different_discount", ("sac",), ("inverted_pendulum",),
                     ("ce-oracle", "retrace"), PAPER_HORIZONS, gammas=(0.9, 0.95, 0.99),
