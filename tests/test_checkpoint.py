@@ -31,8 +31,10 @@ from dimreturn.store import Store
 from dimreturn.sweep import run_and_store
 
 # More intervals than the smoke budget's two, so that a kill lands between checkpoints. The DQN
-# run's replay (32 rows) wraps around; the SAC run's (256 rows) stays partly filled.
-SAC = Config("inverted_pendulum", budget="smoke", num_evals=12, total_steps=32 + 12 * 16)
+# run's replay (32 rows) wraps around; the SAC run's (512 rows) stays partly filled. The SAC run's
+# intervals are the smoke budget's (32 env steps), so its two programs are those of the smoke SAC
+# run of test_smoke_continuous and the book (one compile in the session's cache for all three).
+SAC = Config("inverted_pendulum", budget="smoke", num_evals=8, total_steps=32 + 8 * 32)
 DQN = Config("breakout", agent="dqn", budget="smoke", max_replay=32, num_evals=8, total_steps=32 + 8 * 16)
 
 DRIVER = """

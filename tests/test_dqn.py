@@ -1,8 +1,10 @@
 """DQN: the greedy H-step and Retrace targets by hand, the oracle against the real env, smoke runs.
 
 Compilation dominates on a CPU, so the whole-run tests compile few programs, without XLA
-optimisation: breakout {H=0 (through the CLI), CE H=3, Retrace H=3} and space_invaders
-{CE H=3, Retrace H=3}; the oracle is checked on asterix (randomness in every step). H = 1, 5
+optimisation: breakout {H=0 (through the CLI), CE H=3, Retrace H=3} and freeway {CE H=3,
+Retrace H=3}, the book's smoke programs (one compile in the session's cache for both; freeway
+draws randomness in its step, so the oracle's stored key runs too); the oracle is checked
+against the real env on asterix (randomness in every step). H = 1, 5
 and 10 run the same code with other shapes (the Retrace check on replayed windows uses H = 5,
 the oracle check H = 10).
 """
@@ -25,7 +27,7 @@ from dimreturn.records import DQN_METRICS
 from dimreturn.train import Train
 from programs import compiled_program
 
-SECOND_GAME = "space_invaders"  # the cheapest of the other three to compile (14 s vs 30 s)
+SECOND_GAME = "freeway"  # the book's second smoke game (grids.py)
 G = 0.9
 NAN = float("nan")
 

@@ -1,5 +1,11 @@
-"""Every (agent x expansion) of the continuous family at the smoke budget on two envs, with the
-oracle: the whole compiled program runs, logs finite metrics, and repeats itself bit for bit."""
+"""Every (agent x expansion) of the continuous family at the smoke budget with the oracle: the
+whole compiled program runs, logs finite metrics, and repeats itself bit for bit.
+
+Every pair runs on InvertedPendulum, where its programs are the book's smoke runs (one compile in
+the session's cache for both). A second env adds no code path to the agent or the expansion, only
+the env's own (its step, snapshot and termination inside the training program, with the oracle
+stepping it): SAC-CE through the oracle runs those on Cartpole swing-up. The envs themselves are
+checked against the simulator in test_envs.py."""
 
 from __future__ import annotations
 
@@ -11,14 +17,14 @@ from dimreturn.config import Config
 from dimreturn.records import CONTINUOUS_METRICS
 from programs import compiled_program
 
-ENVS = ("inverted_pendulum", "cartpole_swingup")
+EXPANSIONS = [("none", 0), ("critic", 3), ("actor", 3), ("retrace", 3)]
+CASES = [(agent, expansion, horizon, "inverted_pendulum") for agent in ("sac", "ddpg") for expansion, horizon in EXPANSIONS]
+CASES.append(("sac", "critic", 3, "cartpole_swingup"))
 #: What DDPG does not have (alpha = 0, no temperature loss) is logged as NaN.
 NOT_DDPG = {"alpha", "alpha_loss"}
 
 
-@pytest.mark.parametrize("env", ENVS)
-@pytest.mark.parametrize("expansion,horizon", [("none", 0), ("critic", 3), ("actor", 3), ("retrace", 3)])
-@pytest.mark.parametrize("agent", ["sac", "ddpg"])
+@pytest.mark.parametrize("agent,expansion,horizon,env", CASES)
 def test_smoke_run_finite_and_deterministic(agent, expansion, horizon, env):
     config = Config(env, agent=agent, expansion=expansion, model="oracle", horizon=horizon, budget="smoke")
     tr, run = compiled_program(config)
