@@ -18,8 +18,8 @@ from dimreturn.records import CONTINUOUS_METRICS
 from programs import compiled_program
 
 EXPANSIONS = [("none", 0), ("critic", 3), ("actor", 3), ("retrace", 3)]
-CASES = [(agent, expansion, horizon, "inverted_pendulum") for agent in ("sac", "ddpg") for expansion, horizon in EXPANSIONS]
-CASES.append(("sac", "critic", 3, "cartpole_swingup"))
+CASES = [(agent, expansion, horizon, "inverted_pendulum")
+         for agent in ("sac", "ddpg") for expansion, horizon in EXPANSIONS] + [("sac", "critic", 3, "cartpole_swingup")]
 #: What DDPG does not have (alpha = 0, no temperature loss) is logged as NaN.
 NOT_DDPG = {"alpha", "alpha_loss"}
 
