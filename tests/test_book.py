@@ -30,8 +30,10 @@ from dimreturn.book import driver
 BUDGET = "smoke"
 
 #: Two halves of about equal training work at smoke: (notebook, xdist group), in execution order.
-#: Half "a" trains sac_main, ddpg_main and the Q3 run; half "b" trains dqn_main, the discount
-#: grid and the particle runs, then reads what "a" trained.
+#: Half "a" starts on sac_main, half "b" on dqn_main; where both need a grid (sac_main for
+#: diminishing_returns and discount, ddpg_main for gradients and target_variance) they split its
+#: runs, each training what the other is not (dimreturn.plan.Queue); "a" adds the Q3 run, "b"
+#: the particle runs.
 ORDER = [("diminishing_returns", "a"), ("budgets", "b"), ("preliminaries", "b"), ("gradients", "a"),
          ("discrete", "b"), ("target_distributions", "a"), ("discount", "b"), ("model_error", "a"),
          ("target_variance", "b"), ("appendix", "b")]

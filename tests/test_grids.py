@@ -22,7 +22,7 @@ EXPECTED = {
     ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 1,
     ("sac_particles", "smoke"): 1 + 2 * 1,
     ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 1),
-    ("discount", "smoke"): 2 * (1 + 2 * 1),
+    ("discount", "smoke"): 1 + 2 * 1,
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
     ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 19 + 5, ("gradients", "smoke"): 2 * 6,
 }
@@ -97,9 +97,9 @@ def test_discount_grid_gammas_and_shared_points():
     at_preset = keys(c for c in configs if c.gamma == 0.95)
     sac = keys(GRIDS["sac_main"].configs("paper", envs=["inverted_pendulum"], methods=["ce-oracle", "retrace"]))
     assert at_preset == sac
-    smoke = GRIDS["discount"].configs("smoke")
-    assert {c.gamma for c in smoke} == {0.9, 0.95}
-    assert keys(c for c in smoke if c.gamma == 0.95) <= keys(GRIDS["sac_main"].configs("smoke"))
+    smoke = GRIDS["discount"].configs("smoke")  # the preset's discount only: no run of its own
+    assert {c.gamma for c in smoke} == {0.95}
+    assert keys(smoke) <= keys(GRIDS["sac_main"].configs("smoke"))
 
 
 @pytest.mark.parametrize("budget", ["smoke", "quick", "paper"])

@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -202,6 +203,38 @@ def test_two_sweeps_of_one_store_train_each_config_once(tmp_path):
     outputs = [s.communicate(timeout=300)[0] for s in sweeps]
     assert [s.returncode for s in sweeps] == [0, 0], outputs
     assert counts(tmp_path / "markers", "start") == {c.key: 1 for c in SMOKE_TWO}
+
+
+def test_a_sweep_trains_what_no_one_else_is_training_first_and_then_reads_the_others_record(tmp_path):
+    # Another process (a thread here, on its own lock handle) holds the first config's lock and
+    # stores that record only once the sweep has stored every other one: a sweep that waited for
+    # the first config before the others would wait until the holder gives up (then train it).
+    from sweep_fakes import fake_result, no_estimate
+
+    results = tmp_path / "results"
+    first, others = SMOKE_TWO[0], SMOKE_TWO[1:]
+    store, holding = Store(results), threading.Event()
+
+    def other_process():
+        with store.lock(first):
+            holding.set()
+            deadline = time.monotonic() + 60
+            while not all(store.has(c) for c in others) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            if time.monotonic() < deadline:
+                store.save(fake_result(first))
+
+    holder = threading.Thread(target=other_process)
+    holder.start()
+    holding.wait(30)
+    assert store.busy(first) and not store.busy(others[0])
+    run_fn = FakeRun(str(tmp_path / "markers"))
+    summary = sweep_module.run_configs("two", "smoke", SMOKE_TWO, results=results, run_fn=run_fn,
+                                       estimate=no_estimate, compilation_cache=False, progress=False, verbose=False)
+    holder.join()
+    assert [o.key for o in summary.done] == [c.key for c in others]  # in order, the held one left out
+    assert counts(tmp_path / "markers", "start") == {c.key: 1 for c in others}
+    assert Store(results).has(first) and not store.busy(first)
 
 
 def session_processes(sid: int) -> list[int]:
@@ -465,7 +498,7 @@ def test_python_dash_m_entry_point(tmp_path):
                           "--results", str(tmp_path)], capture_output=True, text=True, check=True)
     listed = out.stdout.splitlines()
     assert sum(line.startswith("missing  ") for line in listed) == len(GRIDS["discount"].configs("smoke"))
-    assert "gamma=0.9" in out.stdout and "gammas 0.99 left out" in out.stdout
+    assert "discount at smoke: gammas 0.9, 0.99 left out" in out.stdout
 
 
 def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypatch, capsys):

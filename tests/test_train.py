@@ -87,7 +87,8 @@ def test_one_seed_program_matches_the_vmapped_one():
     for a, b in zip(jax.tree_util.tree_leaves(direct), jax.tree_util.tree_leaves(vmapped)):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-    (rs1, m1), (rs2, m2) = jax.jit(tr.advance)(direct), jax.jit(jax.vmap(tr.interval))(vmapped)
+    rs1, m1 = jax.jit(tr.advance).lower(direct).compile(options)(direct)
+    rs2, m2 = jax.jit(jax.vmap(tr.interval)).lower(vmapped).compile(options)(vmapped)
     assert set(m1) == set(m2)
     for k in m1:
         assert m1[k].shape == m2[k].shape == (1,), k

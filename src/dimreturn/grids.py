@@ -299,8 +299,11 @@ def _grids() -> dict[str, Grid]:
                              "quick": _QUICK["sac_particles"]})
     discount = Grid("discount", "fig:different_discount", ("sac",), ("inverted_pendulum",),
                     ("ce-oracle", "retrace"), PAPER_HORIZONS, gammas=(0.9, 0.95, 0.99),
-                    # smoke: the preset's 0.95 (those runs are sac_main's) and one other
-                    scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.9, 0.95)),
+                    # smoke: the preset's 0.95 only, whose runs are sac_main's: another discount is
+                    # another constant in the same program, which at smoke would only cost compiles
+                    # (the figure and the verdicts over several discounts are tested on synthetic
+                    # runs: test_figures, test_findings)
+                    scopes={"smoke": Scope(horizons=SMOKE_HORIZONS, gammas=(0.95,)),
                             "quick": _QUICK["discount"]})
     # Q3: plain SAC (H = 0) runs that measure the H-step target distributions, for every H of
     # the analysis, at each checkpoint inside the training program.

@@ -13,7 +13,10 @@ run without an estimate is never started under a deadline (nothing says it would
 time); without a deadline such runs go last. :func:`plan_deadline` simulates ``jobs`` slots
 with the queue from ``now``. The local executor asks the same queue at the real clock each
 time a slot frees, so the real finishing times replace the simulated ones: a run that ends
-early leaves room for a run the simulation left out.
+early leaves room for a run the simulation left out. Given a ``busy`` test (another process is
+training that config now: :meth:`dimreturn.store.Store.busy`), the queue starts the runs no one
+else is training first and waits for the others' records last, so that two processes needing
+the same grid (two notebooks, two sweeps of one store) split it instead of one trailing the other.
 """
 
 from __future__ import annotations
@@ -59,23 +62,30 @@ class Queue:
 
     ``seconds``: estimated seconds per config key (None: unknown). ``deadline``: a time on the
     clock the caller passes to :meth:`take` (None: no deadline). Ties keep the given order.
+    ``busy``: whether another process is training a config now; such a run is taken only when
+    every other run that may start is taken (its slot then waits for the other's record).
     """
 
-    def __init__(self, todo: Sequence[Config], seconds: Mapping[str, float | None], deadline: float | None = None):
+    def __init__(self, todo: Sequence[Config], seconds: Mapping[str, float | None], deadline: float | None = None,
+                 busy: Callable[[Config], bool] | None = None):
         self.seconds = seconds
         self.deadline = deadline
+        self.busy = busy or (lambda config: False)
         self.known = sorted((c for c in todo if seconds[c.key] is not None), key=lambda c: -seconds[c.key])
         self.unknown = [c for c in todo if seconds[c.key] is None]
         self.started: list[Config] = []
 
     def take(self, now: float) -> Config | None:
         """The run a slot free at ``now`` starts, or None: nothing left that ends by the deadline."""
-        for i, config in enumerate(self.known):
-            if self.deadline is None or now + self.seconds[config.key] <= self.deadline:
-                return self._start(self.known.pop(i))
-        if self.deadline is None and self.unknown:
-            return self._start(self.unknown.pop(0))
-        return None
+        fits = [(self.known, i) for i, c in enumerate(self.known)
+                if self.deadline is None or now + self.seconds[c.key] <= self.deadline]
+        if self.deadline is None:
+            fits += [(self.unknown, i) for i in range(len(self.unknown))]
+        if not fits:
+            return None
+        free = [(runs, i) for runs, i in fits if not self.busy(runs[i])]
+        runs, i = (free or fits)[0]
+        return self._start(runs.pop(i))
 
     def _start(self, config: Config) -> Config:
         self.started.append(config)

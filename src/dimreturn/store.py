@@ -203,15 +203,29 @@ class Store:
         so that a second process needing the same config -- notebooks executed side by side, two
         sweeps of one store -- waits, then finds the record. The lock files live in the temporary
         directory, not in the store, which may be committed."""
-        store_id = hashlib.sha256(str(self.root.resolve()).encode()).hexdigest()[:16]
-        folder = Path(tempfile.gettempdir()) / "dimreturn-locks" / store_id
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / f"{config.key}.lock", "w") as handle:
+        with open(self._lock_file(config), "w") as handle:
             fcntl.flock(handle, fcntl.LOCK_EX)
             try:
                 yield
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def busy(self, config: Config) -> bool:
+        """Whether another process holds ``config``'s lock now (:meth:`lock`), i.e. is training
+        it: a sweep starts what no one else is training first (:class:`dimreturn.plan.Queue`)."""
+        with open(self._lock_file(config), "w") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            return False
+
+    def _lock_file(self, config: Config) -> Path:
+        store_id = hashlib.sha256(str(self.root.resolve()).encode()).hexdigest()[:16]
+        folder = Path(tempfile.gettempdir()) / "dimreturn-locks" / store_id
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder / f"{config.key}.lock"
 
     def check_writable(self) -> None:
         """Raise :class:`StoreNotWritable` unless records can be written under the root (created

@@ -500,7 +500,7 @@ def run_configs(name: str, budget: str, configs: Sequence[Config], *, dropped: S
                              compilation_cache=compilation_cache)
     queue = None
     if executor == "local":
-        queue = Queue(todo, plan.seconds, deadline)
+        queue = Queue(todo, plan.seconds, deadline, busy=store.busy)
         outcomes = (_in_process(queue, task, progress, clock) if jobs == 1
                     else _in_subprocesses(queue, task, jobs, store, clock))
     else:  # submitit cannot ask when a slot frees: the simulated schedule selects up front
