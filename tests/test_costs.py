@@ -108,8 +108,10 @@ def test_plan_hours_schedules_the_longest_first_on_the_jobs():
 
 def test_measure_times_the_pieces_of_the_real_program():
     """At smoke: the probe's timed segments are of the config's own schedule, cut to at most
-    SEGMENT_STEPS env steps, and its rate is what its segments and evaluation say."""
-    c = Config("inverted_pendulum", budget="smoke", seeds=1)
+    SEGMENT_STEPS env steps, and its rate is what its segments and evaluation say. (The smoke
+    interval is shorter than a segment, so the probe's programs are the smoke SAC run's, which
+    the session's compilation cache holds.)"""
+    c = Config("inverted_pendulum", budget="smoke")
     p = costs.measure(c, segments=2)
     assert p.key == c.key and Config.from_dict(p.config) == c
     assert p.segment_steps == min(schedule(c).steps_per_interval, costs.SEGMENT_STEPS["brax"])
