@@ -83,8 +83,7 @@ class Queue:
             fits += [(self.unknown, i) for i in range(len(self.unknown))]
         if not fits:
             return None
-        free = [(runs, i) for runs, i in fits if not self.busy(runs[i])]
-        runs, i = (free or fits)[0]
+        runs, i = next(((runs, i) for runs, i in fits if not self.busy(runs[i])), fits[0])
         return self._start(runs.pop(i))
 
     def _start(self, config: Config) -> Config:
