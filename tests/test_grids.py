@@ -19,7 +19,7 @@ EXPECTED = {
     ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 2, ("ddpg_main", "smoke"): 6,
     ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 1 * (1 + 2 * 2),
     ("dqn_main", "smoke"): 2 * (1 + 2 * 1),
-    ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 1,
+    ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 2,
     ("sac_particles", "smoke"): 1 + 2 * 1,
     ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 1),
     ("discount", "smoke"): 1 + 2 * 1,
@@ -74,8 +74,9 @@ def test_particles_per_method():
     assert not any("particles per target" in line for line in GRIDS["sac_particles"].dropped("paper"))
     quick = GRIDS["sac_particles"].resolve("quick")
     assert [(c.method, c.horizon, c.particles) for c in quick.configs] == [
-        ("sac", 0, 1)]
-    assert "sac_particles at quick: horizons 1, 3, 5, 10, 20, 30 left out (the paper has 0, 1, 3, 5, 10, 20, 30)" in quick.dropped
+        ("sac", 0, 1), ("sac-ce-oracle", 1, 3)]
+    assert "sac_particles at quick: horizons 3, 5, 10, 20, 30 left out (the paper has 0, 1, 3, 5, 10, 20, 30)" in quick.dropped
+    assert "sac_particles at quick: particles per target 3 for ce-oracle (the paper has 30 for ce-oracle)" in quick.dropped
 
 
 def test_smoke_caps_the_particles_and_says_so():

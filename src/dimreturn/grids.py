@@ -231,7 +231,7 @@ SMOKE_HORIZONS = (0, 3)
 QUICK_HORIZONS = (0, 1, 3, 5)
 #: quick: the MinAtar games and the particles per target the cost model affords.
 QUICK_DQN_ENVS = ("breakout",)
-QUICK_PARTICLES = 5
+QUICK_PARTICLES = 3
 #: quick: one horizon past 5 for the methods whose plateau the paper shows there (fig:sac_mve_ivg_retrace).
 QUICK_PLATEAU = (0, 1, 3, 5, 10)
 #: quick: the horizons kept where the cost model cuts 3 (the ends of the rise the paper shows).
@@ -261,8 +261,9 @@ _QUICK = {
     "dqn_main": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_ENDS),
     "ddpg_main": Scope(cells={"inverted_pendulum": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS}}),
     "discount": Scope(horizons=(0, 5)),
-    # Five particles per target cost many times one even at H = 1 (the cost table): left to paper.
-    "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0,)}}, particles=QUICK_PARTICLES),
+    # Particles cost several times one particle even at H = 1 (the cost table): one cell, the
+    # cheapest that has a one-particle counterpart in sac_main, tests Q3's "same returns".
+    "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 1)}}, particles=QUICK_PARTICLES),
     "target_analysis": Scope(envs=("inverted_pendulum",)),
 }
 
@@ -289,7 +290,7 @@ def _grids() -> dict[str, Grid]:
     # in the actor's objective; the particle axis is the same vmap whatever the model, so one
     # model each (the two cheapest of the four programs) runs every code path. At 10 particles,
     # actor expansion's backward pass through the simulator made it the longest run of the book.
-    # quick: the baseline only (the cost table prices the particle cells out).
+    # quick: CE (oracle) at H = 1 only, with 3 particles (the cost table prices the others out).
     particles = Grid("sac_particles", "fig:sac_particles", ("sac",), CONTINUOUS_ENVS,
                      ("ce-oracle", "ce-ensemble", "ae-oracle", "ae-ensemble"), PAPER_HORIZONS,
                      particles={"ce-oracle": 30, "ce-ensemble": 30, "ae-oracle": 10, "ae-ensemble": 10},
