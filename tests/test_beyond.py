@@ -199,6 +199,40 @@ def test_saturating_horizon_known_answer(known):
     assert "**AE (oracle)** (paper: stops before H = 5, or gets worse for long horizons" in text
 
 
+# A grid cut per env, as the quick budget's: CE runs H = 10 in env 'a' only, AE runs in 'a' only.
+# Over the envs each H has, H = 10 (1.6, from 'a' alone) would look best; over the envs CE has at
+# every H (0, 1, 5) the best is H = 5.
+UNEVEN = {
+    ("a", "sac", 0): _seeds(10.0, 0.4),
+    **{("a", "sac-ce-oracle", h): _seeds(10 * v, 0.4) for h, v in {1: 1.1, 5: 1.2, 10: 1.6}.items()},
+    **{("a", "sac-ae-oracle", h): _seeds(10 * v, 0.4) for h, v in {1: 1.1, 5: 0.5}.items()},
+    ("b", "sac", 0): _seeds(10.0, 0.1),
+    **{("b", "sac-ce-oracle", h): _seeds(10 * v, 0.1) for h, v in {1: 1.1, 5: 1.2}.items()},
+}
+
+
+def test_an_aggregate_compares_a_method_over_the_same_envs_at_every_horizon():
+    table = make_table(UNEVEN)
+    perf = ag.final_performance(table, ["sac-ce-oracle", "sac-ae-oracle"], reps=REPS).set_index(["method", "horizon"])
+    assert perf.loc[("sac-ce-oracle", 10), ["n_envs", "complete"]].tolist() == [1, False]
+    assert perf.loc[("sac-ce-oracle", 10), "estimate"] == pytest.approx(1.6)
+    assert perf.loc[[("sac-ce-oracle", h) for h in (0, 1, 5)], "complete"].all()
+    assert perf.loc[[("sac-ce-oracle", h) for h in (0, 1, 5)], "n_envs"].tolist() == [2, 2, 2]
+    # AE ran in 'a' only: its baseline is 'a''s alone, so that H = 0 and H > 0 average the same env
+    assert perf.loc[[("sac-ae-oracle", h) for h in (0, 1, 5)], "n_envs"].tolist() == [1, 1, 1]
+    assert perf.loc[[("sac-ae-oracle", h) for h in (0, 1, 5)], "complete"].all()
+    sat = beyond.saturating_horizon(table, ["sac-ce-oracle", "sac-ae-oracle"], reps=REPS).set_index(["env", "method"])
+    every = sat.loc[(beyond.ALL_ENVS, "sac-ce-oracle")]
+    assert (every["horizons"], every["best"]) == ("0, 1, 5", 5)
+    assert sat.loc[("a", "sac-ce-oracle"), "best"] == 10  # the env that ran it still shows it
+    assert (beyond.ALL_ENVS, "sac-ae-oracle") not in sat.index  # one env: no aggregate row
+    text = narrative.final_performance(perf.reset_index())
+    assert "**CE (oracle)**: best at H=5," in text
+    assert "H=10 ran in only 1 of its 2 envs: left out of this comparison" in text
+    curves = ag.aggregate_curves(table, ["sac-ce-oracle"], reps=REPS).groupby("horizon")["complete"].all()
+    assert curves.to_dict() == {0: True, 1: True, 5: True, 10: False}
+
+
 @pytest.mark.parametrize("method, grid, saturating, degrades, verdict", [
     ("sac-ce-oracle", (0, 1, 3), 3, False, "cannot tell"),  # still rising where the grid ends, before H = 5
     ("sac-ce-oracle", (0, 1, 3), 0, False, "agrees"),

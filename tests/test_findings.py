@@ -46,9 +46,10 @@ def test_retrace_against_the_learned_model(rows, verdict):
 
 
 def targets(scale_of_h, checkpoints=12, seed=0):
+    # as the analysis records it: the H = 0 target is Q(s, a), whose variance over particles is 0
     rng = np.random.default_rng(seed)
     return pd.DataFrame([dict(env="inverted_pendulum", checkpoint=c, horizon=h,
-                              target_var=scale_of_h(h) * rng.lognormal(0, 0.3))
+                              target_var=scale_of_h(h) * rng.lognormal(0, 0.3) if h else 0.0)
                          for c in range(checkpoints) for h in (0, 1, 5, 10)])
 
 
@@ -56,13 +57,18 @@ def targets(scale_of_h, checkpoints=12, seed=0):
 def test_target_variance_growth_with_a_bootstrap_over_checkpoints(scale, verdict):
     f = findings.target_variance_grows(targets(scale), reps=500)
     assert f.verdict == verdict
-    assert "H = 10 over H = 0" in f.evidence and "12 checkpoints" in f.evidence
+    assert "H = 10 over H = 1" in f.evidence and "12 checkpoints" in f.evidence and "n/a" not in f.evidence
 
 
 def test_a_variance_that_does_not_grow_is_mostly_not_settled():
     # the 95 % CI of a flat truth covers 1 in most draws (here 20 independent tables)
     verdicts = [findings.target_variance_grows(targets(lambda h: 1.0, seed=s), reps=300).verdict for s in range(20)]
     assert verdicts.count(UNSETTLED) >= 16
+
+
+def test_target_variance_needs_two_horizons_past_zero():
+    two = targets(lambda h: 1.0 + h)
+    assert findings.target_variance_grows(two[two["horizon"] <= 1], reps=100).verdict == UNMEASURED
 
 
 def test_target_variance_of_the_synthetic_analysis_table_without_env_column():
@@ -98,6 +104,16 @@ def test_the_horizon_verdict_is_the_aggregated_rows_where_there_is_one():
     bad = {"inverted_pendulum": "agrees", "cartpole_swingup": "disagrees"}
     assert findings.stops_with_horizon(saturation(bad), "sac-ce-oracle", "c").verdict == FAILS
     assert findings.stops_with_horizon(saturation(bad), "sac-retrace", "c").verdict == UNMEASURED
+
+
+def test_an_aggregate_over_part_of_the_grid_leaves_the_verdict_to_the_envs():
+    # the grid cut per env: H = 10 in inverted_pendulum only; the aggregate (H = 0, 1, 5) cannot tell
+    sat = saturation({"inverted_pendulum": "agrees", "cartpole_swingup": "agrees"}, "cannot tell")
+    sat.loc[sat["env"] == "inverted_pendulum", "horizons"] = "0, 1, 5, 10"
+    f = findings.stops_with_horizon(sat, "sac-ce-oracle", "c")
+    assert f.verdict == HOLDS and "The aggregate covers only the horizons every env ran (H = 0, 1, 5)" in f.evidence
+    sat.loc[sat["env"] == "cartpole_swingup", "verdict"] = "cannot tell"
+    assert findings.stops_with_horizon(sat, "sac-ce-oracle", "c").verdict == UNSETTLED
 
 
 def test_the_horizon_verdict_on_curves_that_stop_or_keep_rising():

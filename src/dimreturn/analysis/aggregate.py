@@ -46,6 +46,12 @@ Conventions (the paper leaves them open; these are ours, stated once here):
   > 100 %), so 125 is a marker, not an estimate: figures draw everything above 100 % as "not
   reached". Across envs: the mean of the per-env percentages (so one env that never reaches
   pushes the aggregate up by 25/n_envs points above its reached time, at most).
+- **The same envs at every H.** A method is aggregated over *its* envs, those where it ran some
+  H > 0: the baseline's runs in other envs are left out of its H = 0 (so its H = 0 and H > 0
+  average the same envs), and a horizon run in only some of them is aggregated over those
+  and marked ``complete = False``: it averages fewer envs than the method's other horizons and
+  is not comparable with them (a budget that cuts the grid per env makes such cells; figures
+  draw them apart, and the findings compare only complete ones).
 - **Reproducibility.** rliable 1.2.0 draws bootstrap indices from numpy's *global* RNG
   (``np.random.choice`` in ``StratifiedBootstrap.update_indices``) and ignores its
   ``random_state`` argument; :func:`interval_estimate` seeds the global RNG with ``seed``
@@ -408,11 +414,20 @@ def env_curves(table: pd.DataFrame, methods: Sequence[str] | None = None, *,
     return pd.concat(frames, ignore_index=True)
 
 
-def _groups(curves: list[RunCurves]) -> dict[tuple[str, int], list[RunCurves]]:
+def _groups(curves: list[RunCurves]) -> dict[tuple[str, int], tuple[list[RunCurves], bool]]:
+    """(method, H) -> (its runs in the method's envs, whether it has a run in each of them); the
+    method's envs are those with a run at H > 0, or every env of a baseline-only family (see
+    "The same envs at every H" above)."""
+    expanded: dict[str, set[str]] = {}
+    for rc in curves:
+        if rc.horizon > 0:
+            expanded.setdefault(rc.method, set()).add(rc.env)
+    own = {m: expanded.get(m) or {rc.env for rc in curves if rc.method == m} for m in {rc.method for rc in curves}}
     groups: dict[tuple[str, int], list[RunCurves]] = {}
     for rc in curves:
-        groups.setdefault((rc.method, rc.horizon), []).append(rc)
-    return groups
+        if rc.env in own[rc.method]:
+            groups.setdefault((rc.method, rc.horizon), []).append(rc)
+    return {(m, h): (runs, {rc.env for rc in runs} == own[m]) for (m, h), runs in groups.items()}
 
 
 def _same_seed_count(method: str, horizon: int, runs: list[RunCurves]) -> int:
@@ -445,17 +460,17 @@ def aggregate_curves(table: pd.DataFrame, methods: Sequence[str] | None = None, 
     ``reps`` resamples, numpy's global RNG seeded with ``seed``).
 
     Columns: method, horizon, progress (% of budget), iqm, lo, hi, alive (fraction of (seed,
-    env) pairs alive), n_envs, n_seeds."""
+    env) pairs alive), n_envs, n_seeds, complete (the cell covers every env of its method)."""
     _check_rule(diverged, ("zero", "last"))
     curves = run_curves(table, methods, metric=metric, normalized=True, baseline=baseline,
                         diverged=diverged, envs=envs, horizons=horizons)
     if not curves:
         return pd.DataFrame(columns=["method", "horizon", "progress", "iqm", "lo", "hi", "alive",
-                                     "n_envs", "n_seeds"])
+                                     "n_envs", "n_seeds", "complete"])
     budget = budget_steps(table, budget)
     grid = progress_grid(curves, budget, n_points)
     frames, memo = [], {}
-    for (method, horizon), runs in _groups(curves).items():
+    for (method, horizon), (runs, complete) in _groups(curves).items():
         n_seeds = _same_seed_count(method, horizon, runs)
         ident = tuple(sorted(rc.key + rc.env for rc in runs))
         if ident not in memo:  # the shared H = 0 baseline is bootstrapped once
@@ -468,7 +483,7 @@ def aggregate_curves(table: pd.DataFrame, methods: Sequence[str] | None = None, 
         point, interval, alive = memo[ident]
         frames.append(pd.DataFrame(dict(method=method, horizon=horizon, progress=100.0 * grid, iqm=point,
                                         lo=interval[0], hi=interval[1], alive=alive, n_envs=len(runs),
-                                        n_seeds=n_seeds)))
+                                        n_seeds=n_seeds, complete=complete)))
     return pd.concat(frames, ignore_index=True)
 
 
@@ -524,7 +539,7 @@ def _scalar_statistic(table, methods, per_env_fn, name, *, reps, seed, confidenc
              for rc in curves], columns=["env", "method", "horizon", name])
     rows, memo = [], {}
     agg = _ACROSS[across]
-    for (method, horizon), runs in _groups(curves).items():
+    for (method, horizon), (runs, complete) in _groups(curves).items():
         n_seeds = _same_seed_count(method, horizon, runs)
         ident = tuple(sorted(rc.key + rc.env for rc in runs))
         if ident not in memo:
@@ -537,8 +552,8 @@ def _scalar_statistic(table, methods, per_env_fn, name, *, reps, seed, confidenc
             memo[ident] = interval_estimate(index, statistic, reps=reps, seed=seed, confidence=confidence)
         point, interval = memo[ident]
         rows.append(dict(method=method, horizon=horizon, estimate=float(point[0]), lo=float(interval[0, 0]),
-                         hi=float(interval[1, 0]), n_envs=len(runs), n_seeds=n_seeds))
-    return pd.DataFrame(rows, columns=["method", "horizon", "estimate", "lo", "hi", "n_envs", "n_seeds"])
+                         hi=float(interval[1, 0]), n_envs=len(runs), n_seeds=n_seeds, complete=complete))
+    return pd.DataFrame(rows, columns=["method", "horizon", "estimate", "lo", "hi", "n_envs", "n_seeds", "complete"])
 
 
 def final_performance(table: pd.DataFrame, methods: Sequence[str] | None = None, *, reps: int = 2000,
@@ -553,7 +568,8 @@ def final_performance(table: pd.DataFrame, methods: Sequence[str] | None = None,
     noisy steps is biased upward under resampling, so the percentile CI sits mostly above the
     point estimate; that is the statistic's nature, not an error.)
 
-    Columns: method, horizon, estimate, lo, hi, n_envs, n_seeds; with ``per_env``: env, method,
+    Columns: method, horizon, estimate, lo, hi, n_envs, n_seeds, complete (the cell covers every
+    env of its method: "The same envs at every H" above); with ``per_env``: env, method,
     horizon, final (no bootstrap)."""
     return _scalar_statistic(table, methods, _final, "final", reps=reps, seed=seed, confidence=confidence,
                              baseline=baseline, metric=metric, diverged=diverged, budget=None, across=across,

@@ -289,8 +289,9 @@ def saturating_horizon(table: pd.DataFrame, methods: Sequence[str] | None = None
                        seed: int = 0, confidence: float = 0.95, baseline: ag.Selector = None,
                        metric: str = "eval_return", diverged: str = "zero", across: str = "mean",
                        envs: Sequence[str] | None = None) -> pd.DataFrame:
-    """Where the return stops: per env and method (and, with more than one env, aggregated over
-    envs as ``env = 'all'``, the ``across`` of the per-env values), the smallest H of the grid
+    """Where the return stops: per env and method (and, for a method run in more than one env,
+    aggregated over its envs as ``env = 'all'``, the ``across`` of the per-env values, at the
+    horizons it ran in every one of them: ``complete`` cells), the smallest H of the grid
     whose final performance (:func:`~dimreturn.analysis.aggregate.final_performance`: max over
     steps of the IQM normalized return) lies inside the ``confidence`` bootstrap CI of the best
     H's, i.e. is at least the best's lower bound; the best H itself when its CI lies above
@@ -312,8 +313,10 @@ def saturating_horizon(table: pd.DataFrame, methods: Sequence[str] | None = None
     present = ag.with_baseline(table, methods, baseline)
     env_list = list(dict.fromkeys(present["env"] if envs is None else [e for e in envs if e in set(present["env"])]))
     parts = [ag.final_performance(table, methods, envs=[e], **kw).assign(env=e) for e in env_list]
-    if len(env_list) > 1:
-        parts.append(ag.final_performance(table, methods, envs=env_list, across=across, **kw).assign(env=ALL_ENVS))
+    if len(env_list) > 1:  # over the horizons each method ran in all of its envs, where it has several
+        both = ag.final_performance(table, methods, envs=env_list, across=across, **kw)
+        several = both.groupby("method")["n_envs"].transform("max") > 1
+        parts.append(both[both["complete"].astype(bool) & several].assign(env=ALL_ENVS))
     rows = []
     for d in parts:
         for method, m in d.groupby("method", sort=False):

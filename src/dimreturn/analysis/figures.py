@@ -119,7 +119,17 @@ def unavailable(message: str, title: str) -> matplotlib.figure.Figure:
     return _finish(fig, title)
 
 
-def _curve(ax, x, centre, lo, hi, alive, colour, label, min_alive, lw=1.3, zorder=2) -> None:
+#: Legend entries for aggregated cells over fewer envs than their method's others (``complete = False``).
+_PARTIAL_LINE = Line2D([], [], color="#555555", lw=1.3, ls="--", label="dashed: fewer envs")
+_PARTIAL_POINT = Line2D([], [], color="#555555", marker="o", mfc="white", ls="none", label="hollow: fewer envs")
+
+
+def _partial(d) -> bool:
+    """Whether an aggregated cell (rows of one method and H) covers fewer envs than its method's others."""
+    return "complete" in d and not bool(np.all(np.asarray(d["complete"], dtype=bool)))
+
+
+def _curve(ax, x, centre, lo, hi, alive, colour, label, min_alive, lw=1.3, zorder=2, ls="-") -> None:
     """A centre line with its band, drawn while ``alive >= min_alive``; an 'x' where it ends early."""
     keep = np.asarray(alive) >= min_alive - 1e-12
     if not keep.any():
@@ -128,7 +138,7 @@ def _curve(ax, x, centre, lo, hi, alive, colour, label, min_alive, lw=1.3, zorde
     sl = slice(0, last + 1)
     x, centre, lo, hi = (np.asarray(a)[sl] for a in (x, centre, lo, hi))
     ax.fill_between(x, lo, hi, color=colour, alpha=0.18, lw=0, zorder=zorder - 1)
-    ax.plot(x, centre, color=colour, label=label, lw=lw, zorder=zorder)
+    ax.plot(x, centre, color=colour, label=label, lw=lw, zorder=zorder, ls=ls)
     if last < len(keep) - 1:  # the run's seeds mostly terminated: mark where the curve ends
         ax.scatter([x[-1]], [centre[-1]], marker="x", s=18, color=colour, zorder=zorder + 1, lw=1.2)
 
@@ -189,6 +199,7 @@ def learning_curves_grid(table: pd.DataFrame, rows: Sequence[str] | None = None,
     agg = (ag.aggregate_curves(table, rows, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
                                diverged=diverged, envs=envs, horizons=horizons) if aggregated else None)
     ncols = len(envs) + int(aggregated)
+    partial = False
     with plt.rc_context(_STYLE):
         fig, axes = plt.subplots(len(rows), ncols, squeeze=False, sharex="col", sharey="col",
                                  figsize=(2.25 * ncols + 0.4, 1.75 * len(rows) + 0.9), layout="constrained")
@@ -202,8 +213,10 @@ def learning_curves_grid(table: pd.DataFrame, rows: Sequence[str] | None = None,
                 for h in horizons:
                     d = sub[sub["horizon"] == h]
                     if len(d):
+                        partial |= _partial(d)
                         _curve(ax, d["progress"], d["iqm"], d["lo"], d["hi"], d["alive"], pal[h], _h_label(h),
-                               min_alive, lw=1.8 if h == 0 else 1.3, zorder=4 if h == 0 else 2)
+                               min_alive, lw=1.8 if h == 0 else 1.3, zorder=4 if h == 0 else 2,
+                               ls="--" if _partial(d) else "-")
                 n_env = int(sub["n_envs"].max()) if len(sub) else 0
                 ax.set_ylabel(f"{method_label(method, agent=False)}\nIQM norm. return", fontweight="bold")
                 ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda x, _: f"{x:.0f}%"))
@@ -230,7 +243,7 @@ def learning_curves_grid(table: pd.DataFrame, rows: Sequence[str] | None = None,
             axes[-1, 0].set_xlabel("training progress (% of budget)")
         for c in range(int(aggregated), ncols):
             axes[-1, c].set_xlabel("env steps")
-        _legend(fig, horizons, agent)
+        _legend(fig, horizons, agent, extra=[_PARTIAL_LINE] if partial else ())
     return _finish(fig, title)
 
 
@@ -250,6 +263,7 @@ def aggregated_learning_curves(table: pd.DataFrame, methods: Sequence[str] | Non
                               diverged=diverged, envs=envs, horizons=horizons)
     horizons = _horizons(agg, horizons)
     pal = horizon_palette(horizons)
+    partial = False
     with plt.rc_context(_STYLE):
         fig, axes = plt.subplots(1, len(methods), squeeze=False, sharey=True,
                                  figsize=(2.6 * len(methods) + 0.4, 2.6), layout="constrained")
@@ -261,14 +275,16 @@ def aggregated_learning_curves(table: pd.DataFrame, methods: Sequence[str] | Non
             for h in horizons:
                 d = sub[sub["horizon"] == h]
                 if len(d):
+                    partial |= _partial(d)
                     _curve(ax, d["progress"], d["iqm"], d["lo"], d["hi"], d["alive"], pal[h], _h_label(h),
-                           min_alive, lw=1.8 if h == 0 else 1.3, zorder=4 if h == 0 else 2)
+                           min_alive, lw=1.8 if h == 0 else 1.3, zorder=4 if h == 0 else 2,
+                           ls="--" if _partial(d) else "-")
             n_env = int(sub["n_envs"].max()) if len(sub) else 0
             ax.set_title(f"{method_label(method)}  ({n_env} env{'s' if n_env != 1 else ''})")
             ax.set_xlabel("training progress (% of budget)")
             ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda x, _: f"{x:.0f}%"))
         axes[0, 0].set_ylabel(f"IQM normalized return\n({int(confidence * 100)}% CI)")
-        _legend(fig, horizons, agent)
+        _legend(fig, horizons, agent, extra=[_PARTIAL_LINE] if partial else ())
     return _finish(fig, title)
 
 
@@ -285,6 +301,7 @@ def discrete_aggregated(table: pd.DataFrame, methods: Sequence[str] = ("dqn-ce-o
 def _points_by_method(stats: pd.DataFrame, methods, horizons, ylabel, agent, title, *, ref=None,
                       above=None, ylim=None, never=None):
     pal = horizon_palette(horizons)
+    partial = False
     with plt.rc_context(_STYLE):
         fig, axes = plt.subplots(1, len(methods), squeeze=False, sharey=True,
                                  figsize=(2.3 * len(methods) + 0.5, 2.5), layout="constrained")
@@ -302,16 +319,19 @@ def _points_by_method(stats: pd.DataFrame, methods, horizons, ylabel, agent, tit
                 ax.axhline(b["estimate"], color="#000000", lw=0.8, ls="--", zorder=1, label="_baseline")
             elif ref is not None:
                 ax.axhline(ref, color="#000000", lw=0.8, ls="--", zorder=1, label="_reference")
-            have = [h for h in horizons if h in sub.index]
+            have = [h for h in horizons if h in sub.index and not _partial(sub.loc[h])]  # comparable ones
             ax.plot([xs[horizons.index(h)] for h in have], [sub.loc[h, "estimate"] for h in have],
                     color="#bbbbbb", lw=0.8, zorder=1, label="_connector")
             for x, h in zip(xs, horizons):
                 if h not in sub.index:
                     continue
                 d = sub.loc[h]
+                hollow = _partial(d)
+                partial |= hollow
                 ax.errorbar([x], [d["estimate"]], yerr=[[d["estimate"] - d["lo"]], [d["hi"] - d["estimate"]]],
                             fmt="o", ms=5 if h else 6, color=pal[h], ecolor=pal[h], elinewidth=1.6, capsize=0,
-                            label=_h_label(h), zorder=3, mec="white", mew=0.6)
+                            label=_h_label(h), zorder=3, mec=pal[h] if hollow else "white",
+                            mfc="white" if hollow else pal[h], mew=1.2 if hollow else 0.6)
             ax.set_xticks(xs, [str(h) for h in horizons])
             ax.set_xlim(-0.5, len(horizons) - 0.5)
             ax.set_xlabel("rollout horizon H")
@@ -323,7 +343,7 @@ def _points_by_method(stats: pd.DataFrame, methods, horizons, ylabel, agent, tit
             ticks = [t for t in (0, 25, 50, 75, 100) if t < never] + [never]
             axes[0, 0].set_yticks(ticks, [f"{t:g}" if t != never else "never" for t in ticks])
         axes[0, 0].set_ylabel(ylabel)
-        _legend(fig, horizons, agent)
+        _legend(fig, horizons, agent, extra=[_PARTIAL_POINT] if partial else ())
     return _finish(fig, title)
 
 

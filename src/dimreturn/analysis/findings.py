@@ -76,15 +76,18 @@ def stops_with_horizon(saturation: pd.DataFrame, method: str, claim: str) -> Fin
     """The return stops growing with H as the paper says, from the saturating-horizon table of
     :func:`dimreturn.analysis.beyond.saturating_horizon` (its per-row verdict against the paper's
     claim: critic expansion and Retrace stop by about H = 5, actor expansion earlier or worse,
-    DQN no gain). The verdict is the aggregated row's where the table has one (``env = 'all'``),
-    else the envs' combined."""
+    DQN no gain). The verdict is the aggregated row's (``env = 'all'``) where the table has one
+    over the method's whole grid, else the envs' combined: an aggregate over the horizons every
+    env ran misses those only some ran, which the per-env rows still test."""
     rows = saturation[saturation["method"] == method]
     label = method_label(method)
     if rows.empty:
         return Finding(claim, UNMEASURED, f"No {label} run with H > 0 in this build.")
     overall = rows[rows["env"] == "all"]
     per_env = rows[rows["env"] != "all"]
-    verdict = (_FROM_SATURATION[overall["verdict"].iloc[0]] if len(overall)
+    grid = sorted({int(h) for hs in per_env["horizons"] for h in hs.split(", ")})
+    whole = len(overall) and overall["horizons"].iloc[0] == ", ".join(map(str, grid))
+    verdict = (_FROM_SATURATION[overall["verdict"].iloc[0]] if whole
                else _combine(_FROM_SATURATION[v] for v in per_env["verdict"]))
     parts = []
     for r in rows.itertuples():
@@ -92,7 +95,9 @@ def stops_with_horizon(saturation: pd.DataFrame, method: str, claim: str) -> Fin
         parts.append(f"{place}: saturating H = {r.saturating} of H = {r.horizons}, best H = {r.best} at "
                      f"{_ci(r.best_estimate, r.best_lo, r.best_hi)}" + (", longest H below the best's CI"
                                                                           if r.degrades else ""))
-    return Finding(claim, verdict, f"{label} — " + "; ".join(parts) + ".")
+    why = (f" The aggregate covers only the horizons every env ran (H = {overall['horizons'].iloc[0]}), so the "
+           f"verdict combines the envs'." if len(overall) and not whole else "")
+    return Finding(claim, verdict, f"{label} — " + "; ".join(parts) + "." + why)
 
 
 # ----- F2: oracle against ensemble at equal H ---------------------------------------------------
@@ -162,13 +167,15 @@ def _grows(point: float, lo: float, hi: float) -> str:
 def target_variance_grows(targets: pd.DataFrame, *, reps: int = 2000, seed: int = 0) -> Finding:
     """F4, first half: the variance of the H-step targets (over particles) grows with H
     (fig:sac_h_target_wasserstein). Per env: the mean over checkpoints of the variance at the
-    longest H over that at the shortest, with a bootstrap CI resampling checkpoints (paired);
+    longest H over that at the shortest H > 0 (the H = 0 target is the critic's Q(s, a) itself,
+    which has no particles to vary over), with a bootstrap CI resampling checkpoints (paired);
     ``holds`` when the CI lies above 1."""
     claim = "the variance of the Q-function targets grows with the horizon (Q2, fig:sac_h_target_wasserstein)."
-    if targets.empty or targets["horizon"].nunique() < 2:
-        return Finding(claim, UNMEASURED, "No target analysis with two horizons or more in this build.")
+    expanded = targets[targets["horizon"] > 0] if len(targets) else targets
+    if expanded.empty or expanded["horizon"].nunique() < 2:
+        return Finding(claim, UNMEASURED, "No target analysis with two horizons H > 0 or more in this build.")
     verdicts, parts = [], []
-    for env, d in (targets.groupby("env", sort=False) if "env" in targets else [(None, targets)]):
+    for env, d in (expanded.groupby("env", sort=False) if "env" in expanded else [(None, expanded)]):
         wide = d.pivot_table(index="checkpoint", columns="horizon", values="target_var").dropna()
         h0, h1 = int(wide.columns.min()), int(wide.columns.max())
         point, lo, hi = _ratio_ci(wide[h1].to_numpy(float), wide[h0].to_numpy(float), np.mean,

@@ -32,15 +32,31 @@ def _bullets(lines: Sequence[str]) -> str:
     return "\n".join(f"- {line}" for line in lines)
 
 
+def _complete(d: pd.DataFrame) -> tuple[pd.DataFrame, str]:
+    """The rows of one method's table (indexed by H) that cover all of its envs, and a sentence
+    naming the horizons left out because they do not (``aggregate``: "The same envs at every H")."""
+    if "complete" not in d or d["complete"].astype(bool).all():
+        return d, ""
+    keep = d["complete"].astype(bool)
+    part = d[~keep]
+    text = (f" H={', '.join(str(int(h)) for h in part.index)} ran in only {int(part['n_envs'].min())} of its "
+            f"{int(d['n_envs'].max())} envs: left out of this comparison (the per-env statements say what "
+            f"{'they show' if len(part) > 1 else 'it shows'}).")
+    return d[keep], text
+
+
 def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
     """fig:aggregated_final_performance in words: per method the best horizon against the
-    baseline (H = 0 is 1 by construction) and the step-to-step changes along H."""
+    baseline (H = 0 is 1 by construction) and the step-to-step changes along H, over the
+    horizons the method ran in all of its envs (the others are named, not compared)."""
     lines, above = [], []
     methods = [m for m in stats["method"].unique()]
     for method in methods:
-        d = stats[stats["method"] == method].sort_values("horizon").set_index("horizon")
+        d, partial = _complete(stats[stats["method"] == method].sort_values("horizon").set_index("horizon"))
         exp = d[d.index > 0]
         if exp.empty:
+            if partial:
+                lines.append(f"**{method_label(method, agent=False)}**: no horizon ran in all of its envs.{partial}")
             continue
         best_h = int(exp["estimate"].idxmax())
         base = d.loc[0] if 0 in d.index else None
@@ -54,10 +70,10 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
                  for a, b in zip(d.index[:-1], d.index[1:])]
         lines.append(f"**{method_label(method, agent=False)}**: best at H={best_h}, {_ci(best)}, {where}; "
                      f"longest horizon H={int(exp.index.max())}: {num(exp['estimate'].iloc[-1])}. "
-                     f"Change per step of the grid: {', '.join(steps)}.")
+                     f"Change per step of the grid: {', '.join(steps)}.{partial}")
         if base is not None and (exp["lo"] > base["hi"]).any():
             above.append(method_label(method, agent=False))
-    n = len(lines)
+    n = sum(1 for line in lines if "no horizon ran in all" not in line)
     head = (f"{len(above)} of {n} expansion method{'s' if n != 1 else ''} "
             f"{'has' if len(above) == 1 else 'have'} a horizon whose CI lies wholly above the "
             f"{agent.upper()} baseline's" + (f" ({', '.join(above)})." if above else "."))
@@ -66,10 +82,11 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
 
 def learning_speed(stats: pd.DataFrame, never: float = 125.0) -> str:
     """fig:aggregated_learning_speed in words: per method the fastest horizon and how many
-    horizons never reach the baseline's best IQM within the budget."""
+    horizons never reach the baseline's best IQM within the budget, over the horizons the
+    method ran in all of its envs."""
     lines = []
     for method in stats["method"].unique():
-        d = stats[stats["method"] == method].sort_values("horizon").set_index("horizon")
+        d, partial = _complete(stats[stats["method"] == method].sort_values("horizon").set_index("horizon"))
         exp = d[d.index > 0]
         if exp.empty:
             continue
@@ -79,12 +96,12 @@ def learning_speed(stats: pd.DataFrame, never: float = 125.0) -> str:
         label = method_label(method, agent=False)
         if len(late) == len(exp):
             lines.append(f"**{label}**: no horizon reaches the baseline's best IQM within the budget "
-                         f"on average ({base}).")
+                         f"on average ({base}).{partial}")
             continue
         lines.append(f"**{label}**: fastest at H={fastest} with {num(exp.loc[fastest, 'estimate'])} % of the "
                      f"budget ({base}); "
                      + (f"H={', '.join(map(str, late))} on average not within the budget." if late
-                        else "every horizon gets there within the budget on average."))
+                        else "every horizon gets there within the budget on average.") + partial)
     return _bullets(lines)
 
 
