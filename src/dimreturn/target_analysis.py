@@ -9,7 +9,10 @@ variance over particles of the targets (``fig:sac_h_target_wasserstein`` rows 2-
 
 Every H shares one set of rollouts (``Q^H`` for all H are prefixes of one ``max(H)``-step
 trajectory, as ``eq:n_step_q`` reads them); the Monte Carlo particles are independent
-rollouts, so target and reference samples are not coupled.
+rollouts, so target and reference samples are not coupled. Both are
+:func:`dimreturn.estimators.expansion_target`, as the agents' targets: the simulator's step from
+the restored ``s`` with the replayed ``a``, then the policy's steps, then the bootstrap (zero for
+the Monte Carlo return).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import jax.numpy as jnp
 
 from dimreturn import replay as rb
 from dimreturn.config import TargetAnalysis
-from dimreturn.estimators import n_step_return
+from dimreturn.estimators import expansion_target
 from dimreturn.models import Oracle, rollout
 
 
@@ -71,11 +74,12 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
             if h == 0:  # Q^0 := Q^pi, the critic itself: filled in by per_sample
                 out.append(jnp.zeros(()))
                 continue
-            rewards = jnp.concatenate([r0[None], ro.rewards[:h - 1]]) if h > 1 else r0[None]
-            ents = jnp.concatenate([jnp.zeros((1,)), ro.entropies[:h - 1]]) if h > 1 else jnp.zeros((1,))
-            terms = jnp.concatenate([d0[None], ro.terminated[:h - 1]]) if h > 1 else d0[None]
+            # every H shares one rollout: Q^H uses its first H - 1 policy steps
+            steps = (ro.rewards[:h - 1], ro.terminated[:h - 1], ro.entropies[:h - 1]) if ro is not None else (
+                jnp.zeros((0,)), jnp.zeros((0,), d0.dtype), jnp.zeros((0,)))
             s_h = ro.obs[h - 1] if h > 1 else obs1
-            out.append(n_step_return(rewards, ents, terms, value(s_h, jax.random.fold_in(k_v, h)), gamma))
+            out.append(expansion_target(r0, d0, steps[0], steps[1], value(s_h, jax.random.fold_in(k_v, h)), gamma,
+                                        rollout_entropies=steps[2]))
         return jnp.stack(out)
 
     def monte_carlo(snapshot, action, k):
@@ -83,9 +87,8 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
         k_start, k_ro = jax.random.split(k)
         s1, obs1, r0, d0 = first_step(snapshot, action, k_start)
         ro = rollout(oracle, None, s1, obs1, policy, spec.mc_horizon - 1, k_ro, done=d0)
-        return n_step_return(jnp.concatenate([r0[None], ro.rewards]),
-                             jnp.concatenate([jnp.zeros((1,)), ro.entropies]),
-                             jnp.concatenate([d0[None], ro.terminated]), jnp.zeros(()), gamma)
+        return expansion_target(r0, d0, ro.rewards, ro.terminated, jnp.zeros(()), gamma,
+                                rollout_entropies=ro.entropies)
 
     def per_sample(obs, snapshot, action, k):
         k_t, k_mc = jax.random.split(k)
