@@ -49,7 +49,7 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
     """fig:aggregated_final_performance in words: per method the best horizon against the
     baseline (H = 0 is 1 by construction) and the step-to-step changes along H, over the
     horizons the method ran in all of its envs (the others are named, not compared)."""
-    lines, above = [], []
+    lines, above, n = [], [], 0  # n: the methods compared along H
     methods = [m for m in stats["method"].unique()]
     for method in methods:
         d, partial = _complete(stats[stats["method"] == method].sort_values("horizon").set_index("horizon"))
@@ -58,6 +58,7 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
             if partial:
                 lines.append(f"**{method_label(method, agent=False)}**: no horizon ran in all of its envs.{partial}")
             continue
+        n += 1
         best_h = int(exp["estimate"].idxmax())
         base = d.loc[0] if 0 in d.index else None
         best = exp.loc[best_h]
@@ -73,7 +74,6 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
                      f"Change per step of the grid: {', '.join(steps)}.{partial}")
         if base is not None and (exp["lo"] > base["hi"]).any():
             above.append(method_label(method, agent=False))
-    n = sum(1 for line in lines if "no horizon ran in all" not in line)
     head = (f"{len(above)} of {n} expansion method{'s' if n != 1 else ''} "
             f"{'has' if len(above) == 1 else 'have'} a horizon whose CI lies wholly above the "
             f"{agent.upper()} baseline's" + (f" ({', '.join(above)})." if above else "."))
