@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 from dimreturn import config, envs
-from dimreturn.compile_cache import UNOPTIMIZED
+from dimreturn.compile_cache import UNOPTIMIZED, WITHOUT_FUSION_EMITTERS
 from dimreturn.envs.cartpole import swingup_reward, tolerance
 
 BATCH, STEPS = 4, 64  # 256 transitions per env: several episodes of the short ones
 TOL = 1e-5
-FAST_COMPILE = dict(UNOPTIMIZED)
+FAST_COMPILE = {**UNOPTIMIZED, **WITHOUT_FUSION_EMITTERS}  # these tests check logic, not rounding
 
 
 def compile_fast(fn, *args):

@@ -97,7 +97,7 @@ def test_one_seed_program_matches_the_vmapped_one():
 
 @pytest.mark.parametrize("budget", ["smoke", "quick", "paper"])
 def test_only_smoke_compiles_unoptimised_and_not_backprop_through_the_simulator(budget):
-    from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED
+    from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED, WITHOUT_FUSION_EMITTERS
 
     def options(**kw):
         return Config("inverted_pendulum", agent="sac", horizon=3, budget=budget, **kw).compiler_options
@@ -105,7 +105,7 @@ def test_only_smoke_compiles_unoptimised_and_not_backprop_through_the_simulator(
     smoke = budget == "smoke"
     for kw in (dict(expansion="critic", model="oracle"), dict(expansion="critic", model="ensemble"),
                dict(expansion="actor", model="ensemble"), dict(expansion="retrace")):
-        assert options(**kw) == (UNOPTIMIZED if smoke else {}), kw
+        assert options(**kw) == ({**UNOPTIMIZED, **WITHOUT_FUSION_EMITTERS} if smoke else {}), kw
     # Actor expansion through the oracle differentiates the simulator: optimised at every budget
     # (at smoke, the first level).
-    assert options(expansion="actor", model="oracle") == (LIGHTLY_OPTIMIZED if smoke else {})
+    assert options(expansion="actor", model="oracle") == ({**LIGHTLY_OPTIMIZED, **WITHOUT_FUSION_EMITTERS} if smoke else {})

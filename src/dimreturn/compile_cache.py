@@ -18,6 +18,11 @@ UNOPTIMIZED = {"xla_backend_optimization_level": 0}
 #: The first optimisation level: for smoke programs that must still run fast (back-propagation
 #: through the simulator), at less compile time than the default level.
 LIGHTLY_OPTIMIZED = {"xla_backend_optimization_level": 1}
+#: XLA:CPU's element-wise emitters in place of its fusion emitters, for programs whose numbers
+#: mean nothing (the smoke budget, tests of logic): about half the compile's CPU time at the same
+#: run time (``benchmarks/compile_options.py``). Their rounding may differ in the last bits, so
+#: nothing whose values are kept (a record at another budget, a constant baked into one) uses them.
+WITHOUT_FUSION_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 
 #: Environment variable naming the cache directory; "off" disables the cache.
 CACHE_ENV = "DIMRETURN_JAX_CACHE"

@@ -423,17 +423,18 @@ class Config:
     @property
     def compiler_options(self) -> dict[str, Any]:
         """XLA options for compiling this config's run: none, or at a budget without
-        ``xla_optimization`` (smoke) the backend's optimisation passes off — except for actor
-        expansion through the oracle, whose back-propagation through the simulator runs several
-        times slower unoptimised, more than the compile saves; it gets the first optimisation
-        level, about as fast to run as the default and faster to compile
-        (``benchmarks/compile_cache.py`` times a run's compile)."""
-        from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED
+        ``xla_optimization`` (smoke) the backend's optimisation passes off and XLA:CPU's
+        element-wise emitters in place of its fusion emitters — except for actor expansion
+        through the oracle, whose back-propagation through the simulator runs several times
+        slower unoptimised, more than the compile saves; it gets the first optimisation level,
+        about as fast to run as the default and faster to compile
+        (``benchmarks/compile_options.py`` times each option set on a grid's programs)."""
+        from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED, WITHOUT_FUSION_EMITTERS
 
         if BUDGETS[self.budget].xla_optimization:
             return {}
         backprop_through_simulator = self.expansion == "actor" and self.model == "oracle"
-        return dict(LIGHTLY_OPTIMIZED if backprop_through_simulator else UNOPTIMIZED)
+        return {**(LIGHTLY_OPTIMIZED if backprop_through_simulator else UNOPTIMIZED), **WITHOUT_FUSION_EMITTERS}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Config":
