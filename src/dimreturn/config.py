@@ -206,6 +206,8 @@ class BudgetSpec:
     episode_length: int | None = None
     num_evals: int | None = None
     ensemble_pretrain_steps: int | None = None
+    ensemble_eval_transitions: int | None = None  # of the model's held-out metrics (EnsembleHyper)
+    ensemble_eval_starts: int | None = None
     dqn_eps_steps: int | None = None
     dqn_target_period: int | None = None
     #: False: XLA compiles the run without its backend optimisation passes (``compiler_options``).
@@ -218,7 +220,8 @@ BUDGETS: dict[str, BudgetSpec] = {
     "smoke": BudgetSpec(
         "smoke", seeds=2, eval_envs=2, steps_cap={e: 96 for e in ENVS}, num_envs_cap=2,
         min_replay=32, batch_size=16, max_replay=512, episode_length=60, num_evals=2,
-        ensemble_pretrain_steps=4, dqn_eps_steps=64, dqn_target_period=16, xla_optimization=False,
+        ensemble_pretrain_steps=4, ensemble_eval_transitions=64, ensemble_eval_starts=8,
+        dqn_eps_steps=64, dqn_target_period=16, xla_optimization=False,
     ),
     # A 2-core CPU machine: the cells of each figure that carry the paper's findings (grids.py), at
     # 3 seeds; InvertedPendulum at paper scale, the other envs shortened.
@@ -366,8 +369,10 @@ class Config:
             set_("continuous", self.continuous or ContinuousHyper())
         if self.model == "ensemble":
             ens = self.ensemble or EnsembleHyper()
-            if self.ensemble is None and budget.ensemble_pretrain_steps:
-                ens = dataclasses.replace(ens, pretrain_steps=budget.ensemble_pretrain_steps)
+            if self.ensemble is None:
+                for name in ("pretrain_steps", "eval_transitions", "eval_starts"):
+                    if getattr(budget, f"ensemble_{name}"):
+                        ens = dataclasses.replace(ens, **{name: getattr(budget, f"ensemble_{name}")})
             set_("ensemble", ens)
         else:
             set_("ensemble", None)
