@@ -31,7 +31,7 @@ book: $(STAMP)
 # The whole suite, two workers: unit tests, every notebook at the smoke budget (one shared results
 # store), a checked build of the book and each page in headless Chromium. loadgroup keeps each half
 # of the book on one worker (see tests/test_book.py). The 25 slowest tests are listed at the end,
-# for keeping the suite under its 30-minute target.
+# for keeping the suite under its 20-minute target.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -p no:cacheprovider -n 2 --dist loadgroup --durations=25 tests
 
