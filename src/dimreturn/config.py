@@ -369,10 +369,10 @@ class Config:
             set_("continuous", self.continuous or ContinuousHyper())
         if self.model == "ensemble":
             ens = self.ensemble or EnsembleHyper()
-            if self.ensemble is None:
-                for name in ("pretrain_steps", "eval_transitions", "eval_starts"):
-                    if getattr(budget, f"ensemble_{name}"):
-                        ens = dataclasses.replace(ens, **{name: getattr(budget, f"ensemble_{name}")})
+            if self.ensemble is None:  # the budget's sizes, where it sets them
+                sizes = {name: getattr(budget, f"ensemble_{name}")
+                         for name in ("pretrain_steps", "eval_transitions", "eval_starts")}
+                ens = dataclasses.replace(ens, **{k: v for k, v in sizes.items() if v})
             set_("ensemble", ens)
         else:
             set_("ensemble", None)
