@@ -3,6 +3,7 @@ of its config, and its config one that the current grids resolve at its budget (
 budget or a default that would orphan committed records fails here, not silently in the book)."""
 
 import json
+import re
 import subprocess
 from pathlib import Path
 
@@ -27,6 +28,20 @@ def test_a_committed_record_is_valid_and_current(key):
                             f"is no config of the current grids at its budget")
     prov = json.loads((RESULTS / key / "provenance.json").read_text())
     commit = prov["git"]["commit"]
-    assert commit and not prov["git"]["dirty"], f"record {key} was not made by committed code"
+    assert re.fullmatch(r"[0-9a-f]{40}", commit or "") and not prov["git"]["dirty"], \
+        f"record {key} was not made by committed code"
+
+
+def _full_history() -> bool:
+    """Whether this checkout has the project's whole history (not a release tarball or a shallow clone)."""
+    shallow = subprocess.run(["git", "-C", str(RESULTS.parent), "rev-parse", "--is-shallow-repository"],
+                             capture_output=True, text=True)
+    return shallow.returncode == 0 and shallow.stdout.strip() == "false"
+
+
+@pytest.mark.skipif(not _full_history(), reason="needs the project's git history (a full clone)")
+@pytest.mark.parametrize("key", KEYS)
+def test_a_committed_record_was_made_by_a_commit_of_this_history(key):
+    commit = json.loads((RESULTS / key / "provenance.json").read_text())["git"]["commit"]
     ancestor = subprocess.run(["git", "-C", str(RESULTS.parent), "merge-base", "--is-ancestor", commit, "HEAD"])
     assert ancestor.returncode == 0, f"record {key} was made by commit {commit}, which is not in this history"

@@ -14,7 +14,10 @@ import pandas as pd
 import pytest
 
 from dimreturn import provenance
-from dimreturn.config import SCHEMA_VERSION, Config, ContinuousHyper
+import dataclasses
+
+from dimreturn.config import (ABSENT, SCHEMA_VERSION, Config, ContinuousHyper, DQNHyper, EnsembleHyper,
+                              TargetAnalysis, optional)
 from dimreturn.grids import GRIDS
 from dimreturn.store import CorruptRecordWarning, ID_COLUMNS, Store, StoreNotWritable
 
@@ -53,6 +56,75 @@ def test_any_field_change_gives_a_new_key(change):
     fields = dict(env=BASE.env, expansion="critic", horizon=3, budget="smoke")
     fields.update(change)
     assert Config(**fields).key != BASE.key
+
+
+# ----- keys that survive a new field --------------------------------------------------------
+RESULTS = TESTS.parent / "results"
+#: The fields of the keyed dataclasses when the first records were stored. A field added since is
+#: declared ``optional()`` (left out of the key at its absent value), or every stored key changes.
+FIRST_FIELDS = {
+    Config: ("env agent expansion model horizon particles gamma seeds budget total_steps num_envs action_repeat "
+             "episode_length min_replay max_replay batch_size num_evals eval_envs continuous dqn ensemble "
+             "target_analysis"),
+    ContinuousHyper: ("actor_lr critic_lr alpha_lr alpha_init target_entropy_scale tau hidden retrace_lambda "
+                      "exploration_noise updates_per_step"),
+    DQNHyper: ("lr optimizer eps_start eps_end eps_steps eval_eps target_period hidden conv_features "
+               "retrace_lambda updates_per_step"),
+    EnsembleHyper: ("members hidden lr weight_decay logvar_min_init logvar_max_init logvar_bound_penalty "
+                    "batch_size updates_per_step holdout_fraction holdout_block pretrain_steps epochs_per_step "
+                    "normalize_targets eval_transitions eval_starts"),
+    TargetAnalysis: "samples particles mc_horizon horizons chunk",
+}
+
+
+@pytest.mark.parametrize("cls", list(FIRST_FIELDS), ids=lambda c: c.__name__)
+def test_every_field_added_since_the_first_records_is_optional(cls):
+    added = [f.name for f in dataclasses.fields(cls) if f.name not in FIRST_FIELDS[cls].split()]
+    plain = [name for name in added if ABSENT not in {f.name: f for f in dataclasses.fields(cls)}[name].metadata]
+    assert plain == [], (f"{cls.__name__} fields {plain} change every stored record key: declare them with "
+                         "config.optional() (absent from the key at their default)")
+
+
+def _with_new_field(cls, spec):
+    return dataclasses.make_dataclass(f"{cls.__name__}WithNewField", [("probe_interval", int | None, spec)],
+                                      bases=(cls,), frozen=True)
+
+
+def _committed_configs():
+    for folder in sorted(p for p in RESULTS.iterdir() if (p / "config.json").is_file()):
+        yield folder.name, json.loads((folder / "config.json").read_text())
+
+
+def test_a_new_optional_field_keeps_every_committed_key():
+    # Config and a hyperparameter dataclass each get a field defaulting to its absent value: every
+    # committed record (results/) and every key of every grid at every budget (record_keys.json) stays.
+    from record_keys import committed
+
+    NewConfig, NewHyper = _with_new_field(Config, optional()), _with_new_field(ContinuousHyper, optional())
+    records = list(_committed_configs())
+    assert len(records) >= 37
+    for key, stored in records:
+        config = NewConfig.from_dict(stored)
+        if config.continuous is not None:
+            config = dataclasses.replace(config, continuous=NewHyper(**dataclasses.asdict(config.continuous)))
+            assert type(config.continuous) is NewHyper
+        assert config.key == key, f"record {key}: the new field changed its key"
+    names = [f.name for f in dataclasses.fields(Config)]
+    for grid, budgets in committed().items():
+        for budget, keys in budgets.items():
+            configs = [NewConfig(**{n: getattr(c, n) for n in names}) for c in GRIDS[grid].configs(budget)]
+            assert sorted(c.key for c in configs) == keys, f"grid {grid} at {budget}"
+    # Set, the new field is part of the run's identity.
+    key, stored = records[0]
+    assert NewConfig.from_dict({**stored, "probe_interval": 5}).key != key
+
+
+def test_a_new_plain_field_would_change_the_keys():
+    # The control of the test above: without optional(), the same field orphans every record.
+    NewConfig = _with_new_field(Config, dataclasses.field(default=None))
+    key, stored = next(_committed_configs())
+    assert NewConfig.from_dict(stored).key != key
+    assert Config.from_dict(stored).key == key
 
 
 # ----- writing and reading -------------------------------------------------------------------

@@ -69,6 +69,38 @@ def parse_method(name: str) -> tuple[str, str, str | None]:
 #: Bumped whenever the meaning of a stored record changes; part of every record key.
 SCHEMA_VERSION = 1
 
+#: Field metadata naming the value at which a field is *absent* from a record key.
+ABSENT = "dimreturn.absent"
+
+
+def optional(absent: Any = None, **kwargs: Any) -> Any:
+    """A config field that is left out of the record key while it holds ``absent`` (its default).
+
+    Every field added to :class:`Config` or to one of its hyperparameter dataclasses after the
+    first records were stored is declared this way, so that adding it keeps every stored key:
+    a config that does not use the new setting hashes exactly as before (:func:`canonical`).
+    ``tests/test_store.py`` fails on a new field declared without it.
+    """
+    return field(default=absent, metadata={ABSENT: absent, **kwargs.pop("metadata", {})}, **kwargs)
+
+
+def canonical(value: Any) -> Any:
+    """The content a record key hashes: dataclasses as dicts of their fields, recursively, with
+    every :func:`optional` field at its absent value left out (``dataclasses.asdict`` otherwise)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        out = {}
+        for f in dataclasses.fields(value):
+            v = getattr(value, f.name)
+            if ABSENT in f.metadata and v == f.metadata[ABSENT]:
+                continue
+            out[f.name] = canonical(v)
+        return out
+    if isinstance(value, (list, tuple)):
+        return [canonical(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: canonical(v) for k, v in value.items()}
+    return value
+
 
 @dataclass(frozen=True)
 class EnvPreset:
@@ -421,8 +453,10 @@ class Config:
 
     @property
     def key(self) -> str:
-        """Stable record key: hash of the canonical config and the schema version."""
-        payload = f"v{SCHEMA_VERSION}:{self.to_json()}".encode()
+        """Stable record key: hash of the config's canonical content (:func:`canonical`, in which
+        an :func:`optional` field at its absent value does not appear) and the schema version."""
+        content = json.dumps(canonical(self), sort_keys=True, separators=(",", ":"))
+        payload = f"v{SCHEMA_VERSION}:{content}".encode()
         return hashlib.sha256(payload).hexdigest()[:16]
 
     @property
