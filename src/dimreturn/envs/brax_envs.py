@@ -32,16 +32,15 @@ BACKENDS: dict[str, str] = {
     # generalized 5e-7 per step and 1e-5 over 250 free-running steps (our XML has no damping),
     # positional 0.7, spring 1.0, mjx 5e-7.
     "cartpole_swingup": "generalized",
-    # generalized 0.33, positional 4.9, spring 3.4, mjx 1e-5.
-    "hopper": "generalized",
-    # generalized 11, positional 28, spring 22, mjx 0.18.
-    "walker2d": "generalized",
-    # generalized 8.9 (4.0 with an exact mass-matrix solve), positional 34, spring 61, mjx 2.5e-4.
-    "halfcheetah": "generalized",
+    # The locomotion tasks are the authors' definitions (envs/locomotion.py), on the successor of
+    # the pbd solver they ran; closeness to MuJoCo is not the criterion there (book/envs.md).
+    "hopper": "positional",
+    "walker2d": "positional",
+    "halfcheetah": "positional",
 }
 
 #: Termination rules on observations, the same comparisons the Brax envs make on their state.
-#: Brax obs layouts: inverted_pendulum [q(2), qd(2)]; hopper/walker2d [z, q[2:], clip(qd, 10)].
+#: Obs layouts: inverted_pendulum [q(2), qd(2)]; the locomotion tasks [torso z, ...] (envs/locomotion.py).
 
 
 def _terminates_inverted_pendulum(next_obs: jax.Array) -> jax.Array:
@@ -52,30 +51,22 @@ def _terminates_cartpole_swingup(next_obs: jax.Array) -> jax.Array:
     return jnp.abs(next_obs[..., 0]) > 1.0
 
 
-def _terminates_hopper(next_obs: jax.Array) -> jax.Array:
-    # Brax also terminates when any |q[2:]| or |qd| reaches 100; qd is clipped to +-10 in the
-    # observation, so that part of the rule is invisible here (never met in our rollouts).
-    z, angle, q_rest = next_obs[..., 0], next_obs[..., 1], next_obs[..., 1:5]
-    healthy = jnp.all((-100.0 < q_rest) & (q_rest < 100.0), axis=-1)
-    healthy &= (0.7 < z) & (z < jnp.inf) & (-0.2 < angle) & (angle < 0.2)
-    return ~healthy
+def _terminates_locomotion(name: str) -> Callable[[jax.Array], jax.Array]:
+    # The authors' rule on the torso height, the observation's first entry.
+    def terminates(next_obs: jax.Array) -> jax.Array:
+        from dimreturn.envs.locomotion import TASKS, terminates
 
+        return terminates(TASKS[name], next_obs[..., 0])
 
-def _terminates_walker2d(next_obs: jax.Array) -> jax.Array:
-    z, angle = next_obs[..., 0], next_obs[..., 1]
-    return ~((0.8 < z) & (z < 2.0) & (-1.0 < angle) & (angle < 1.0))
-
-
-def _never(next_obs: jax.Array) -> jax.Array:
-    return jnp.zeros(next_obs.shape[:-1], bool)
+    return terminates
 
 
 TERMINATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "inverted_pendulum": _terminates_inverted_pendulum,
     "cartpole_swingup": _terminates_cartpole_swingup,
-    "hopper": _terminates_hopper,
-    "walker2d": _terminates_walker2d,
-    "halfcheetah": _never,
+    "hopper": _terminates_locomotion("hopper"),
+    "walker2d": _terminates_locomotion("walker2d"),
+    "halfcheetah": _terminates_locomotion("halfcheetah"),
 }
 
 
@@ -91,6 +82,10 @@ def _brax_pipeline_env(name: str, backend: str):
             from dimreturn.envs.cartpole import CartpoleSwingup
 
             return CartpoleSwingup(backend=backend)
+        if name in ("hopper", "walker2d", "halfcheetah"):
+            from dimreturn.envs.locomotion import AuthorsLocomotion
+
+            return AuthorsLocomotion(name, backend=backend)
         with contextlib.redirect_stdout(io.StringIO()):  # "Failed to import warp", on stdout
             import brax.envs
 
