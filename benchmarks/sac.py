@@ -31,6 +31,8 @@ HERE = Path(__file__).resolve().parent
 RESULTS = HERE.parent / "book" / "measured"
 PEER = HERE / "peers" / "brax_sac.py"
 CARTPOLE = HERE.parent / "src" / "dimreturn" / "envs" / "cartpole.py"
+LOCOMOTION = HERE.parent / "src" / "dimreturn" / "envs" / "locomotion.py"
+LOCOMOTION_TASKS = ("hopper", "walker2d", "halfcheetah")
 
 
 # ----- the peer ------------------------------------------------------------------------------
@@ -42,6 +44,11 @@ def brax_sac(peer_python: str, env: str, transitions: int, seed: int, *, action_
            "--seed", str(seed)]
     if env == "cartpole_swingup":
         cmd += ["--env", "cartpole_swingup", "--env-module", f"{CARTPOLE}:CartpoleSwingup"]
+    elif env in LOCOMOTION_TASKS:  # the authors' task definitions, on the pipeline ours runs
+        from dimreturn.envs.brax_envs import BACKENDS
+
+        cmd += ["--env", env, "--env-module", f"{LOCOMOTION}:AuthorsLocomotion",
+                "--env-kwargs", json.dumps({"name": env}), "--backend", BACKENDS[env]]
     else:
         cmd += ["--env", env]
     out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
@@ -379,23 +386,29 @@ def learning(args) -> dict:
     from dimreturn.config import Config
 
     out = {}
-    for env, budget in (("inverted_pendulum", "paper"), ("cartpole_swingup", "quick")):
-        if args.envs and env not in args.envs:
+    # The locomotion tasks at quick: SAC H = 0 against the peer (their CE runs are the campaign's).
+    for env, budget in (("inverted_pendulum", "paper"), ("cartpole_swingup", "quick"),
+                        *((task, "quick") for task in LOCOMOTION_TASKS)):
+        if (args.envs and env not in args.envs) or (not args.envs and env in LOCOMOTION_TASKS):
             continue
         base = Config(env, agent="sac", budget=budget, seeds=args.seeds)
         ce3 = Config(env, agent="sac", expansion="critic", model="oracle", horizon=3, budget=budget, seeds=args.seeds)
         row = {}
         for name, cfg in (("sac", base), ("sac-ce-oracle-h3", ce3)):
+            if name != "sac" and env in LOCOMOTION_TASKS:
+                continue
             r = ours(cfg)
             row[name] = dict(final_iqm=float(iqm(np.array(r["final_returns"]))), run_s=r["run_s"],
                              compile_s=r["compile_s"], finals=r["final_returns"], curve=r["curve"])
-        finals, times = [], []
+        finals, times, curves = [], [], []
         for seed in range(base.seeds):
             b = brax_sac(args.peer_python, env, base.total_steps, seed, action_repeat=base.action_repeat,
-                         gamma=base.gamma, min_replay=base.min_replay, num_evals=11, eval_envs=base.eval_envs)
+                         gamma=base.gamma, min_replay=base.min_replay, num_evals=11, eval_envs=base.eval_envs,
+                         batch=base.batch_size, num_envs=base.num_envs)
             finals.append(b["final_eval_return"])
             times.append(b["total_wall_seconds"])
-        row["brax-sac"] = dict(final_iqm=float(iqm(np.array(finals))), finals=finals, run_s=sum(times))
+            curves.append(b["curve"])
+        row["brax-sac"] = dict(final_iqm=float(iqm(np.array(finals))), finals=finals, run_s=sum(times), curves=curves)
         out[env] = dict(budget=budget, seeds=base.seeds, transitions=base.total_steps, particles=ce3.particles,
                         results=row, machine=machine(), date=time.strftime("%Y-%m-%d"),
                         command="python benchmarks/sac.py " + " ".join(sys.argv[1:]))

@@ -233,6 +233,7 @@ class BudgetSpec:
     steps_cap: Mapping[str, int] = field(default_factory=dict)  # per-env absolute step counts
     num_envs_cap: int | None = None
     min_replay: int | None = None
+    min_replay_by_env: Mapping[str, int] = field(default_factory=dict)  # per-env warm-up, before min_replay
     batch_size: int | None = None
     max_replay: int | None = None
     episode_length: int | None = None
@@ -266,6 +267,9 @@ BUDGETS: dict[str, BudgetSpec] = {
                    "asterix": 100_000, "space_invaders": 100_000},
         num_envs_cap=16, min_replay=None, num_evals=50, ensemble_pretrain_steps=500,
         dqn_eps_steps=50_000,
+        # The locomotion tasks' warm-up: the paper's 65,536 random transitions would be two thirds
+        # of a 100k run; 5,120 (320 steps of the 16 envs) is the usual SAC start on these tasks.
+        min_replay_by_env={"hopper": 5_120, "walker2d": 5_120, "halfcheetah": 5_120},
     ),
     "paper": BudgetSpec("paper", seeds=9, eval_envs=128),
 }
@@ -379,7 +383,7 @@ class Config:
             num_envs=num_envs,
             action_repeat=preset.action_repeat,
             episode_length=budget.episode_length or preset.episode_length,
-            min_replay=budget.min_replay or preset.min_replay,
+            min_replay=budget.min_replay_by_env.get(self.env) or budget.min_replay or preset.min_replay,
             max_replay=budget.max_replay or preset.max_replay,
             batch_size=budget.batch_size or preset.batch_size,
             num_evals=budget.num_evals or preset.num_evals,
