@@ -74,7 +74,7 @@ def test_normalization_rejects_nonpositive_baseline(hand):
     zero = hand.copy()
     zero.loc[(zero.env == "b") & (zero.method == "sac"), "eval_return"] = 0.0
     with pytest.raises(ValueError, match="<= 0"):
-        ag.final_performance(zero, ["sac-ce-oracle"], reps=10)
+        ag.final_performance(zero, ["sac-ce-oracle"])
 
 
 def test_normalization_needs_a_baseline_in_every_env(hand):
@@ -95,9 +95,9 @@ def test_baseline_selector_is_agent_specific(hand):
     ddpg = make_table({("a", "ddpg", 0): {s: [1, 2, 3, 3] for s in range(4)},
                        ("a", "ddpg-ce-oracle", 1): {s: [1, 3, 3, 6] for s in range(4)}})
     t = pd.concat([hand, ddpg])
-    own = ag.final_performance(t, ["ddpg-ce-oracle"], reps=10, envs=["a"])
+    own = ag.final_performance(t, ["ddpg-ce-oracle"], envs=["a"])
     assert own.set_index("horizon").loc[1, "estimate"] == pytest.approx(6 / 3)  # by DDPG's own H = 0
-    by_sac = ag.final_performance(t, ["ddpg-ce-oracle"], reps=10, envs=["a"],
+    by_sac = ag.final_performance(t, ["ddpg-ce-oracle"], envs=["a"],
                                   baseline={"agent": "sac", "expansion": "none", "horizon": 0})
     assert by_sac.set_index("horizon").loc[1, "estimate"] == pytest.approx(6 / 9)
 
@@ -110,16 +110,26 @@ def test_final_performance_and_learning_speed_by_hand(hand):
     assert ls[("a", 1)] == pytest.approx(50.0)  # IQM 9 = C_A at step 200 of 400
     assert ls[("b", 1)] == ag.NEVER_REACHED
     assert ls[("a", 0)] == pytest.approx(75.0) and ls[("b", 0)] == pytest.approx(75.0)
-    agg = ag.final_performance(hand, ["sac-ce-oracle"], reps=50).set_index("horizon")
+    agg = ag.final_performance(hand, ["sac-ce-oracle"]).set_index("horizon")
     assert agg.loc[1, "estimate"] == pytest.approx((11 / 9 + 0.8) / 2)
     assert agg.loc[0, "estimate"] == pytest.approx(1.0)
-    assert agg.loc[1, "lo"] <= agg.loc[1, "estimate"] <= agg.loc[1, "hi"]
-    sp = ag.learning_speed(hand, ["sac-ce-oracle"], reps=50).set_index("horizon")
+    # End-of-training score (4 steps: the window is the last one). A: CE seeds 9, 10, 12, 18 -> IQM 11,
+    # baseline 4, 8, 8, 9 -> 8; B: 16 and 10 for every seed. Over C_A = 9, C_B = 20:
+    assert agg.loc[1, "score"] == pytest.approx((11 / 9 + 0.8) / 2)
+    assert agg.loc[0, "score"] == pytest.approx((8 / 9 + 0.5) / 2)
+    assert agg.loc[1, "gain"] == pytest.approx((11 / 9 + 0.8) / 2 - (8 / 9 + 0.5) / 2)
+    # Yuen, 4 seeds: A's CE winsorized 10, 10, 12, 12 (/9): s_w^2 = 4 / 3 / 81, d = 3 s_w^2 / 2 = 2 / 81;
+    # B has no spread; weights 1/2: se = sqrt(2) / 18, 1 degree of freedom (t = 12.7062)
+    assert agg.loc[1, "score_hi"] - agg.loc[1, "score"] == pytest.approx(12.7062 * np.sqrt(2) / 18, rel=1e-4)
+    sp = ag.learning_speed(hand, ["sac-ce-oracle"]).set_index("horizon")
     assert sp.loc[1, "estimate"] == pytest.approx((50 + 125) / 2)
     assert sp.loc[0, "estimate"] == pytest.approx(75.0)
-    assert ag.learning_speed(hand, ["sac-ce-oracle"], reps=10, never_reached=110.0).set_index(
+    # Each seed's own first crossing: A's CE seeds reach 9 at steps 300, 200, 200, 200 (75, 50, 50, 50 %:
+    # IQM 50); B's never (125)
+    assert sp.loc[1, "score"] == pytest.approx((50 + 125) / 2)
+    assert ag.learning_speed(hand, ["sac-ce-oracle"], never_reached=110.0).set_index(
         "horizon").loc[1, "estimate"] == pytest.approx((50 + 110) / 2)
-    assert ag.learning_speed(hand, ["sac-ce-oracle"], reps=10, budget={"a": 800, "b": 400}, per_env=True
+    assert ag.learning_speed(hand, ["sac-ce-oracle"], budget={"a": 800, "b": 400}, per_env=True
                              ).set_index(["env", "horizon"]).loc[("a", 1), "percent"] == pytest.approx(25.0)
 
 
@@ -164,21 +174,17 @@ def test_aggregate_curves_equal_rliable_on_the_same_scores():
         np.testing.assert_allclose(mine["progress"], 100 * np.arange(1, 9) / 8, rtol=1e-12)
 
 
-def test_final_performance_ci_equals_rliable_with_whole_curve_resampling():
-    envs = ("inverted_pendulum", "hopper")
-    t = syn.learning_curves(envs=envs, methods=("sac-ce-oracle",), horizons=(0, 3), seeds=4, num_evals=8,
-                            diverge=False)
-    out = ag.final_performance(t, ["sac-ce-oracle"], reps=60, seed=3).set_index("horizon")
-    scores = _smoke_scores(t, envs, "sac-ce-oracle", 3)
-
-    def statistic(idx):  # loops and scipy, independent of the vectorized code
-        idx = idx.astype(int)
-        per_env = [scipy.stats.trim_mean(scores[idx[:, j], j, :], 0.25, axis=0).max() for j in range(len(envs))]
-        return np.array([np.mean(per_env)])
-    np.random.seed(3)
-    point, interval = rly.get_interval_estimates({"x": np.tile(np.arange(4.0)[:, None], (1, 2))}, statistic, reps=60)
-    assert out.loc[3, "estimate"] == pytest.approx(point["x"][0], rel=1e-9)
-    assert [out.loc[3, "lo"], out.loc[3, "hi"]] == pytest.approx(interval["x"][:, 0], rel=1e-9)
+def test_the_gain_over_h0_is_yuens_test_on_the_end_of_training_scores():
+    t = syn.learning_curves(envs=("inverted_pendulum",), methods=("sac-ce-oracle",), horizons=(0, 3), seeds=5,
+                            num_evals=20, diverge=False)
+    out = ag.final_performance(t, ["sac-ce-oracle"]).set_index("horizon")
+    scores = {h: _smoke_scores(t, ("inverted_pendulum",), "sac-ce-oracle", h)[:, 0, -2:].mean(axis=-1)
+              for h in (0, 3)}  # 20 checkpoints: the last 2
+    assert ag.final_window(20) == 2
+    ref = scipy.stats.ttest_ind(scores[3], scores[0], trim=0.25, equal_var=False).confidence_interval(0.95)
+    assert [out.loc[3, "gain_lo"], out.loc[3, "gain_hi"]] == pytest.approx([ref.low, ref.high], rel=1e-10)
+    assert out.loc[3, "score"] == pytest.approx(scipy.stats.trim_mean(scores[3], 0.25), rel=1e-12)
+    assert np.isnan(out.loc[0, "gain"])
 
 
 def test_bootstrap_is_reproducible_and_leaves_the_global_rng_alone():
@@ -192,9 +198,6 @@ def test_bootstrap_is_reproducible_and_leaves_the_global_rng_alone():
     c = ag.aggregate_curves(t, reps=40, seed=1)
     pd.testing.assert_frame_equal(a, b)
     assert not np.allclose(a["lo"], c["lo"])
-    f1 = ag.final_performance(t, reps=40, seed=5)
-    f2 = ag.final_performance(t, reps=40, seed=5)
-    pd.testing.assert_frame_equal(f1, f2)
 
 
 def test_rliable_ignores_random_state_which_is_why_we_seed_globally():
@@ -262,7 +265,7 @@ def test_final_performance_gap_is_zero_for_identical_runs():
                             seeds=3, num_evals=6, diverge=False)
     twin = t[t.horizon > 0].assign(method="sac-ce-ensemble", model="ensemble",
                                    key=lambda d: d["key"] + "-ens")
-    g = ag.final_performance_gap(pd.concat([t, twin]), "sac-ce-oracle", "sac-ce-ensemble", reps=30)
+    g = ag.final_performance_gap(pd.concat([t, twin]), "sac-ce-oracle", "sac-ce-ensemble")
     assert g["horizon"].tolist() == [1, 3]
     assert np.allclose(g["estimate"], 0.0)
     assert (g["lo"] <= 0).all() and (g["hi"] >= 0).all()

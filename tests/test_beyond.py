@@ -53,9 +53,10 @@ def synthetic():
                                horizons=(0, 1, 3, 10), seeds=4, num_evals=6, rng_seed=2)
 
 
-def _peak_scores(table: pd.DataFrame, envs, method: str, horizon: int) -> np.ndarray:
-    """(seeds, envs) normalized returns at the step where the run's IQM peaks, from the raw table
-    with scipy (independent of beyond.final_scores; no diverged seeds in the table)."""
+def _end_scores(table: pd.DataFrame, envs, method: str, horizon: int) -> np.ndarray:
+    """(seeds, envs) normalized returns at the last logged step (the end-of-training window of
+    tables with fewer than 15 steps), from the raw table with scipy (independent of
+    beyond.final_scores; no diverged seeds in the table)."""
     cols = []
     for env in envs:
         base = table[(table.env == env) & (table.method == method.split("-")[0])]
@@ -63,16 +64,17 @@ def _peak_scores(table: pd.DataFrame, envs, method: str, horizon: int) -> np.nda
         run = table[(table.env == env) & (table.horizon == horizon)
                     & (table.method == (method if horizon else method.split("-")[0]))]
         v = run.pivot(index="seed", columns="step", values="eval_return").to_numpy() / c_env
-        cols.append(v[:, np.argmax(scipy.stats.trim_mean(v, 0.25, axis=0))])
+        assert ag.final_window(v.shape[1]) == 1
+        cols.append(v[:, -1])
     return np.stack(cols, axis=1)
 
 
-def test_final_scores_iqm_is_final_performance(synthetic):
+def test_final_scores_iqm_is_the_end_of_training_score(synthetic):
     scores = beyond.final_scores(synthetic)
-    per_env = ag.final_performance(synthetic, per_env=True).set_index(["env", "method", "horizon"])["final"]
+    per_env = ag.final_performance(synthetic, per_env=True).set_index(["env", "method", "horizon"])["score"]
     iqm = scores.groupby(["env", "method", "horizon"])["score"].apply(lambda s: ag.iqm(s.to_numpy(), axis=0))
     pd.testing.assert_series_equal(iqm.sort_index(), per_env.sort_index(), check_names=False, rtol=1e-12)
-    np.testing.assert_allclose(_peak_scores(synthetic, ["inverted_pendulum", "hopper"], "sac-ce-oracle", 3),
+    np.testing.assert_allclose(_end_scores(synthetic, ["inverted_pendulum", "hopper"], "sac-ce-oracle", 3),
                                beyond._matrix(scores, "sac-ce-oracle", 3, ["inverted_pendulum", "hopper"]),
                                rtol=1e-12)
 
@@ -106,8 +108,8 @@ def test_improvement_table_ci_equals_rliable(synthetic):
     out = beyond.improvement_table(synthetic, ["sac-ce-oracle"], reps=REPS, seed=4)
     envs = ["inverted_pendulum", "hopper"]
     for h, ref in ((3, 0), (3, 1), (10, 3)):
-        x = _peak_scores(synthetic, envs, "sac-ce-oracle", h)
-        y = _peak_scores(synthetic, envs, "sac-ce-oracle", ref)
+        x = _end_scores(synthetic, envs, "sac-ce-oracle", h)
+        y = _end_scores(synthetic, envs, "sac-ce-oracle", ref)
         np.random.seed(4)
         point, interval = rly.get_interval_estimates(
             {"x": [x, y]}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=REPS)
@@ -132,8 +134,8 @@ def test_performance_profiles_known_answer_and_rliable(known, synthetic):
     assert prof.groupby("horizon").size().tolist() == [5] * 5
     out = beyond.performance_profiles(synthetic, ["sac-ae-oracle"], reps=REPS, seed=9)
     grid = beyond.profile_taus(beyond.final_scores(synthetic, ["sac-ae-oracle"]))
-    for h in (0, 3):  # (H = 10 has diverged seeds, which _peak_scores does not handle)
-        scores = _peak_scores(synthetic, ["inverted_pendulum", "hopper"], "sac-ae-oracle", h)
+    for h in (0, 3):  # (H = 10 has diverged seeds, which _end_scores does not handle)
+        scores = _end_scores(synthetic, ["inverted_pendulum", "hopper"], "sac-ae-oracle", h)
         np.random.seed(9)
         point, interval = rly.create_performance_profile({"x": scores}, grid, reps=REPS)
         mine = out[out.horizon == h]
@@ -145,9 +147,10 @@ def test_performance_profiles_known_answer_and_rliable(known, synthetic):
 
 def test_cost_table_known_answer(synthetic):
     timing = syn.timings(synthetic, flops=True)
-    out = beyond.cost_table(synthetic, timing, reps=REPS).set_index(["method", "horizon"])
-    perf = ag.final_performance(synthetic, reps=REPS).set_index(["method", "horizon"])
-    pd.testing.assert_frame_equal(out[["estimate", "lo", "hi"]], perf[["estimate", "lo", "hi"]])
+    out = beyond.cost_table(synthetic, timing).set_index(["method", "horizon"])
+    perf = ag.final_performance(synthetic).set_index(["method", "horizon"])
+    cols = ["estimate", "score", "score_lo", "score_hi"]
+    pd.testing.assert_frame_equal(out[cols], perf[cols])
     for (method, h), row in out.iterrows():
         expansion = parse_method(method)[1] if h else "none"
         assert row["seconds_per_transition"] == pytest.approx(syn.seconds_per_transition(expansion, h))
@@ -159,7 +162,7 @@ def test_cost_table_known_answer(synthetic):
     gone = synthetic.loc[(synthetic.env == "hopper") & (synthetic.horizon == 3), "key"].unique()
     partial = partial[~partial.key.isin(gone)]
     assert beyond.available_costs(partial) == ["seconds_per_transition"]
-    out = beyond.cost_table(synthetic, partial, reps=REPS).set_index(["method", "horizon"])
+    out = beyond.cost_table(synthetic, partial).set_index(["method", "horizon"])
     assert out.loc[("sac-ce-oracle", 3), "n_timed"] == 1 and np.isnan(out.loc[("sac-ce-oracle", 3), "flops_per_update"])
 
 
@@ -180,23 +183,59 @@ def test_timing_records_give_seconds_per_transition():
     assert beyond.seconds_per_transition(timing).tolist() == [96.0]
 
 
-def test_saturating_horizon_known_answer(known):
-    out = beyond.saturating_horizon(known, ["sac-ce-oracle", "sac-ae-oracle"], reps=REPS)
+def _spread_seeds(final: float, spread: float) -> dict[int, list[float]]:
+    """Four seeds whose last step is ``final`` -+ ``spread`` and -+ 2 ``spread``: IQM ``final``,
+    winsorized [f - s, f - s, f + s, f + s], so Yuen's squared standard error is 2 s^2 (1 degree
+    of freedom) and the interval of the difference of two such runs is +- t(0.975, 2) 2 s = 8.61 s."""
+    ends = [final - 2 * spread, final - spread, final + spread, final + 2 * spread]
+    return {i: [0.2 * e, 0.4 * e, 0.6 * e, e] for i, e in enumerate(ends)}
+
+
+# Env 'a' (C = 10, s = 0.01 normalized: differences beyond 0.086 are told apart): CE rises to 1.21
+# at H=5; H=3 (1.20) is not told apart from it, H=1 (1.10) is: saturates at H=3, best H=5. AE peaks
+# at H=1 (0.10 above H=0) and collapses at H=10. Env 'b': CE still rising at H=10 (1.3 -> 1.5). DQN
+# on 'breakout' (s = 0.1: differences beyond 0.86): flat, saturates at H=0.
+SEPARABLE = {
+    ("a", "sac", 0): _spread_seeds(10.0, 0.1),
+    **{("a", "sac-ce-oracle", h): _spread_seeds(10 * v, 0.1) for h, v in {1: 1.10, 3: 1.20, 5: 1.21, 10: 1.19}.items()},
+    **{("a", "sac-ae-oracle", h): _spread_seeds(10 * v, 0.1) for h, v in {1: 1.10, 3: 0.90, 10: 0.50}.items()},
+    ("b", "sac", 0): _spread_seeds(10.0, 0.1),
+    **{("b", "sac-ce-oracle", h): _spread_seeds(10 * v, 0.1) for h, v in {1: 1.1, 3: 1.2, 5: 1.3, 10: 1.5}.items()},
+    **{("b", "sac-ae-oracle", h): _spread_seeds(10 * v, 0.1) for h, v in {1: 1.1, 3: 0.9, 10: 0.5}.items()},
+    ("breakout", "dqn", 0): _spread_seeds(10.0, 1.0),
+    **{("breakout", "dqn-ce-oracle", h): _spread_seeds(10 * v, 1.0) for h, v in {1: 1.0, 3: 0.98}.items()},
+}
+
+
+def test_saturating_horizon_known_answer():
+    separable = make_table(SEPARABLE)
+    out = beyond.saturating_horizon(separable, ["sac-ce-oracle", "sac-ae-oracle"])
     by = out.set_index(["env", "method"])
     a_ce = by.loc[("a", "sac-ce-oracle")]
     assert (a_ce["best"], a_ce["saturating"], a_ce["verdict"]) == (5, 3, "agrees")
-    assert a_ce["saturating_estimate"] == pytest.approx(1.2) and a_ce["horizons"] == "0, 1, 3, 5, 10"
+    assert a_ce["saturating_score"] == pytest.approx(1.2) and a_ce["horizons"] == "0, 1, 3, 5, 10"
+    assert a_ce["best_hi"] - a_ce["best_score"] == pytest.approx(12.7062 * np.sqrt(2) * 0.01, rel=1e-4)
     a_ae = by.loc[("a", "sac-ae-oracle")]
     assert (a_ae["best"], a_ae["saturating"], a_ae["degrades"], a_ae["verdict"]) == (1, 1, True, "agrees")
+    assert a_ae["longest_hi"] == pytest.approx(0.5 - 1.1 + 4.302653 * 2 * 0.01, rel=1e-4)
     b_ce = by.loc[("b", "sac-ce-oracle")]
     assert (b_ce["best"], b_ce["saturating"], b_ce["verdict"]) == (10, 10, "disagrees")
     assert (beyond.ALL_ENVS, "sac-ce-oracle") in by.index
-    dqn = beyond.saturating_horizon(known, ["dqn-ce-oracle"], reps=REPS)
+    dqn = beyond.saturating_horizon(separable, ["dqn-ce-oracle"])
     assert dqn[["env", "saturating", "verdict"]].values.tolist() == [["breakout", 0, "agrees"]]
     text = narrative.saturating_horizon(out)
     assert "agrees in 3 of 4 (env, method) pairs, disagrees in 1 and cannot tell in 0" in text
     assert "It disagrees for CE (oracle) on B (H=10)." in text
     assert "**AE (oracle)** (paper: stops before H = 5, or gets worse for long horizons" in text
+
+
+def test_a_gap_smaller_than_the_interval_of_the_difference_does_not_saturate():
+    # the same runs with four times the spread (s = 0.04: differences up to 0.34 are not told
+    # apart): CE in 'a' is not told apart from H = 0 at any H, so it saturates at H = 0
+    wide = make_table({("a", "sac", 0): _spread_seeds(10.0, 0.4), ("a", "sac-ce-oracle", 1): _spread_seeds(11.0, 0.4),
+                       ("a", "sac-ce-oracle", 5): _spread_seeds(12.1, 0.4)})
+    sat = beyond.saturating_horizon(wide, ["sac-ce-oracle"]).set_index("env")
+    assert sat.loc["a", ["best", "saturating", "verdict"]].tolist() == [5, 0, "agrees"]
 
 
 # A grid cut per env, as the quick budget's: CE runs H = 10 in env 'a' only, AE runs in 'a' only.
@@ -213,7 +252,7 @@ UNEVEN = {
 
 def test_an_aggregate_compares_a_method_over_the_same_envs_at_every_horizon():
     table = make_table(UNEVEN)
-    perf = ag.final_performance(table, ["sac-ce-oracle", "sac-ae-oracle"], reps=REPS).set_index(["method", "horizon"])
+    perf = ag.final_performance(table, ["sac-ce-oracle", "sac-ae-oracle"]).set_index(["method", "horizon"])
     assert perf.loc[("sac-ce-oracle", 10), ["n_envs", "complete"]].tolist() == [1, False]
     assert perf.loc[("sac-ce-oracle", 10), "estimate"] == pytest.approx(1.6)
     assert perf.loc[[("sac-ce-oracle", h) for h in (0, 1, 5)], "complete"].all()
@@ -221,13 +260,13 @@ def test_an_aggregate_compares_a_method_over_the_same_envs_at_every_horizon():
     # AE ran in 'a' only: its baseline is 'a''s alone, so that H = 0 and H > 0 average the same env
     assert perf.loc[[("sac-ae-oracle", h) for h in (0, 1, 5)], "n_envs"].tolist() == [1, 1, 1]
     assert perf.loc[[("sac-ae-oracle", h) for h in (0, 1, 5)], "complete"].all()
-    sat = beyond.saturating_horizon(table, ["sac-ce-oracle", "sac-ae-oracle"], reps=REPS).set_index(["env", "method"])
+    sat = beyond.saturating_horizon(table, ["sac-ce-oracle", "sac-ae-oracle"]).set_index(["env", "method"])
     every = sat.loc[(beyond.ALL_ENVS, "sac-ce-oracle")]
     assert (every["horizons"], every["best"]) == ("0, 1, 5", 5)
     assert sat.loc[("a", "sac-ce-oracle"), "best"] == 10  # the env that ran it still shows it
     assert (beyond.ALL_ENVS, "sac-ae-oracle") not in sat.index  # one env: no aggregate row
     text = narrative.final_performance(perf.reset_index())
-    assert "**CE (oracle)**: best at H=5," in text
+    assert "**CE (oracle)**: best at H=5 with" in text
     assert "H=10 ran in only 1 of its 2 envs: left out of this comparison" in text
     curves = ag.aggregate_curves(table, ["sac-ce-oracle"], reps=REPS).groupby("horizon")["complete"].all()
     assert curves.to_dict() == {0: True, 1: True, 5: True, 10: False}
@@ -267,19 +306,19 @@ def test_smoke_shaped_tables_never_raise():
         assert beyond.improvement_table(t, methods, reps=10)["method"].nunique() == len(methods) - 1
         assert not beyond.improvement_table(t, methods, reps=10, formatted=True).empty
         assert set(beyond.performance_profiles(t, methods, reps=10)["method"]) == set(methods)
-        assert len(beyond.cost_table(t, timing, methods, reps=10)) == 2 * len(methods) - 1
-        untimed = beyond.cost_table(t, timing.iloc[:0], methods, reps=10)  # no record has a timing
+        assert len(beyond.cost_table(t, timing, methods)) == 2 * len(methods) - 1
+        untimed = beyond.cost_table(t, timing.iloc[:0], methods)  # no record has a timing
         assert untimed["seconds_per_transition"].isna().all() and (untimed["n_timed"] == 0).all()
-        sat = beyond.saturating_horizon(t, methods, reps=10)
+        sat = beyond.saturating_horizon(t, methods)
         assert len(sat) == len(methods) - 1 and set(sat["env"]) == set(t["env"])
         assert narrative.saturating_horizon(sat).startswith("The saturating horizon")
         shown = methods[:-1]
         figs = [F.probability_of_improvement(t, shown, agent=agent, reps=10),
                 F.performance_profiles(t, shown, agent=agent, reps=10),
-                F.cost_of_return(t, timing, shown, agent=agent, reps=10),
-                F.cost_of_return(t, timing.iloc[:0], shown, agent=agent, reps=10)]
+                F.cost_of_return(t, timing, shown, agent=agent),
+                F.cost_of_return(t, timing.iloc[:0], shown, agent=agent)]
         assert [len(f.axes) for f in figs] == [len(shown), len(shown), 1, 1]
         matplotlib.pyplot.close("all")
     empty = t[t.horizon == 0]
-    assert beyond.improvement_table(empty, reps=10).empty and beyond.saturating_horizon(empty, reps=10).empty
-    assert narrative.saturating_horizon(beyond.saturating_horizon(empty, reps=10)).startswith("No expansion run")
+    assert beyond.improvement_table(empty).empty and beyond.saturating_horizon(empty).empty
+    assert narrative.saturating_horizon(beyond.saturating_horizon(empty)).startswith("No expansion run")

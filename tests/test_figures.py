@@ -88,21 +88,23 @@ def test_one_env_one_horizon_smoke():
     t = syn.learning_curves(envs=("hopper",), methods=("sac-ce-oracle",), horizons=(0, 1), seeds=2, num_evals=2)
     fig = F.learning_curves_grid(t, reps=REPS)
     assert len(fig.axes) == 2 and all(curves(ax) == ["H=0", "H=1"] for ax in fig.axes)
-    assert len(F.final_performance(t, reps=REPS).axes) == 1
+    assert len(F.final_performance(t).axes) == 1
 
 
 def test_final_performance_and_learning_speed(smoke):
     for fn in (F.final_performance, F.learning_speed):
-        fig = fn(smoke, reps=REPS)
+        fig = fn(smoke)
         assert len(fig.axes) == 5
         assert [ax.get_title() for ax in fig.axes][:2] == ["SAC-CE (oracle)", "SAC-CE (NN)"]
         for ax in fig.axes:
-            assert points(ax) == [f"H={h}" for h in H]
+            # the paper's statistic a point per H, the per-seed statistic beside it with its interval
+            assert curves(ax) == [f"H={h}" for h in H]
+            assert [c.get_label() for c in ax.containers] == ["_score"] * len(H)
             assert [t.get_text() for t in ax.get_xticklabels()] == [str(h) for h in H]
-    ticks = [t.get_text() for t in F.learning_speed(smoke, reps=REPS).axes[0].get_yticklabels()]
+    ticks = [t.get_text() for t in F.learning_speed(smoke).axes[0].get_yticklabels()]
     assert ticks[-1] == "never"
-    fig = F.final_performance(smoke, ["sac-retrace"], reps=REPS, horizons=[0, 3])
-    assert len(fig.axes) == 1 and points(fig.axes[0]) == ["H=0", "H=3"]
+    fig = F.final_performance(smoke, ["sac-retrace"], horizons=[0, 3])
+    assert len(fig.axes) == 1 and curves(fig.axes[0]) == ["H=0", "H=3"]
 
 
 def test_aggregated_and_discrete():
@@ -165,11 +167,11 @@ def test_discount_ablation():
 
 
 def test_compounding_error(smoke):
-    fig = F.compounding_error(smoke, reps=REPS)
+    fig = F.compounding_error(smoke)
     left, right = fig.axes
     assert curves(left) == ["InvertedPendulum", "Hopper"]
     assert points(right) == ["SAC-CE", "SAC-AE"]
-    only_ce = F.compounding_error(smoke[~smoke.method.str.contains("ae")], reps=REPS)
+    only_ce = F.compounding_error(smoke[~smoke.method.str.contains("ae")])
     assert points(only_ce.axes[1]) == ["SAC-CE"]
     none = F.compounding_error(smoke.drop(columns=[c for c in smoke if c.startswith("compounding")]))
     assert "no learned-model runs of SAC" in none.axes[0].texts[0].get_text()
@@ -177,7 +179,7 @@ def test_compounding_error(smoke):
 
 
 def test_save_writes_png_and_pdf(smoke, tmp_path):
-    fig = F.final_performance(smoke, ["sac-ce-oracle"], reps=REPS)
+    fig = F.final_performance(smoke, ["sac-ce-oracle"])
     paths = F.save(fig, tmp_path / "sub" / "final")
     assert [p.suffix for p in paths] == [".png", ".pdf"]
     assert all(p.exists() and p.stat().st_size > 1000 for p in paths)
@@ -220,11 +222,11 @@ def test_probability_of_improvement_and_performance_profiles(smoke):
 
 def test_cost_of_return(smoke):
     timing = syn.timings(smoke, device="gpu: NVIDIA H100", flops=True)
-    fig = F.cost_of_return(smoke, timing, reps=REPS)
+    fig = F.cost_of_return(smoke, timing)
     assert len(fig.axes) == 2 and all(ax.get_xscale() == "log" for ax in fig.axes)
     assert points(fig.axes[0]) == ["CE (oracle)", "CE (NN)", "Retrace", "AE (oracle)", "AE (NN)", "H=0 (SAC)"]
     assert fig.axes[0].get_title() == "measured on gpu: NVIDIA H100"
-    fig = F.cost_of_return(smoke, timing.drop(columns="flops_per_update"), ["sac-retrace"], reps=REPS)
+    fig = F.cost_of_return(smoke, timing.drop(columns="flops_per_update"), ["sac-retrace"])
     assert len(fig.axes) == 1 and points(fig.axes[0]) == ["Retrace", "H=0 (SAC)"]
 
 

@@ -6,13 +6,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond, findings
+from dimreturn.analysis import intervals as iv
 from dimreturn.analysis import synthetic as syn
 from dimreturn.analysis.findings import FAILS, HOLDS, UNMEASURED, UNSETTLED, Finding
 
 
-def gap(*rows):
-    return pd.DataFrame([dict(horizon=h, estimate=e, lo=lo, hi=hi, n_envs=1) for h, e, lo, hi in rows])
+def gap(*rows, spread=0.1):
+    """A final_performance_gap table: (H, estimate, lo, hi) rows, one env, 3 seeds per run."""
+    return pd.DataFrame([dict(horizon=h, estimate=e, lo=lo, hi=hi, paper=e, spread=spread, components=2.0, n_envs=1,
+                              n_seeds=3) for h, e, lo, hi in rows])
 
 
 @pytest.mark.parametrize("rows, verdict", [
@@ -24,6 +28,24 @@ def test_model_accuracy_verdict_from_the_gap_and_the_margin(rows, verdict):
     f = findings.model_accuracy(gap(*rows))
     assert f.verdict == verdict
     assert "H = 5" in f.evidence and "margin of 0.1" in f.evidence
+    assert ("What would settle it" in f.markdown()) == (verdict == UNSETTLED)
+
+
+def test_a_finding_not_settled_says_how_many_seeds_would_settle_it():
+    # H = 5: estimate 0.15 against a margin of 0.1 (distance 0.05), spread 0.1 over two runs of
+    # equal spread; H = 1 holds and needs nothing
+    f = findings.model_accuracy(gap((1, 0.02, -0.05, 0.08), (5, 0.15, -0.05, 0.35)))
+    n = iv.seeds_needed(0.1, 2.0, 0.05)
+    assert f.verdict == UNSETTLED and f.seeds == n and f.seeds_now == 3
+    assert iv.half_width(0.1, 2.0, n) < 0.05 <= iv.half_width(0.1, 2.0, n - 1)
+    assert f.settle == f"H = 5: about {n} seeds per run (now 3)."
+    # an estimate on the margin: no number of seeds
+    on = findings.model_accuracy(gap((5, 0.1, -0.1, 0.3)))
+    assert on.seeds is None and "no number of seeds per run" in on.settle
+    table = findings.settle_table({"page": {"F2": f, "F2 on the margin": on,
+                                            "held": findings.model_accuracy(gap((1, 0.0, -0.05, 0.05)))}})
+    assert table["finding"].tolist() == ["F2", "F2 on the margin"]
+    assert table["seeds_needed"].tolist()[0] == n and pd.isna(table["seeds_needed"].tolist()[1])
 
 
 def test_a_finding_without_data_says_not_measured():
@@ -54,44 +76,45 @@ def targets(scale_of_h, checkpoints=12, seed=0):
 
 
 @pytest.mark.parametrize("scale, verdict", [(lambda h: (1 + h) ** 2, HOLDS), (lambda h: 1 / (1 + h), FAILS)])
-def test_target_variance_growth_with_a_bootstrap_over_checkpoints(scale, verdict):
-    f = findings.target_variance_grows(targets(scale), reps=500)
+def test_target_variance_growth_with_an_interval_over_checkpoints(scale, verdict):
+    f = findings.target_variance_grows(targets(scale))
     assert f.verdict == verdict
     assert "H = 10 over H = 1" in f.evidence and "12 checkpoints" in f.evidence and "n/a" not in f.evidence
 
 
 def test_a_variance_that_does_not_grow_is_mostly_not_settled():
     # the 95 % CI of a flat truth covers 1 in most draws (here 20 independent tables)
-    verdicts = [findings.target_variance_grows(targets(lambda h: 1.0, seed=s), reps=300).verdict for s in range(20)]
+    verdicts = [findings.target_variance_grows(targets(lambda h: 1.0, seed=s)).verdict for s in range(20)]
     assert verdicts.count(UNSETTLED) >= 16
 
 
 def test_target_variance_needs_two_horizons_past_zero():
     two = targets(lambda h: 1.0 + h)
-    assert findings.target_variance_grows(two[two["horizon"] <= 1], reps=100).verdict == UNMEASURED
+    assert findings.target_variance_grows(two[two["horizon"] <= 1]).verdict == UNMEASURED
 
 
 def test_target_variance_of_the_synthetic_analysis_table_without_env_column():
-    assert findings.target_variance_grows(syn.target_checkpoints(checkpoints=8), reps=300).verdict == HOLDS
+    assert findings.target_variance_grows(syn.target_checkpoints(checkpoints=8)).verdict == HOLDS
 
 
 def test_gradients_that_grow_or_shrink_with_the_horizon():
     # synthetic: actor gradient std ~ exp(H / 6) for actor expansion, critic's ~ 1 + H / 10
     curves = syn.learning_curves(envs=("inverted_pendulum",), horizons=(0, 1, 5, 10), seeds=6, num_evals=8,
                                  diverge=False)
-    grows = findings.gradients_grow(curves, "sac-ae-oracle", reps=500)
+    grows = findings.gradients_grow(curves, "sac-ae-oracle")
     assert grows.verdict == HOLDS and "H = 10 over H = 0" in grows.evidence
-    assert findings.gradients_grow(curves, "sac-ae-ensemble", kind="critic", reps=500).verdict == HOLDS
+    assert findings.gradients_grow(curves, "sac-ae-ensemble", kind="critic").verdict == HOLDS
     shrinking = curves.assign(actor_grad_std=curves["actor_grad_std"] / np.exp(curves["horizon"] / 2.0))
-    assert findings.gradients_grow(shrinking, "sac-ae-oracle", reps=500).verdict == FAILS
+    assert findings.gradients_grow(shrinking, "sac-ae-oracle").verdict == FAILS
     assert findings.gradients_grow(curves.iloc[:0], "sac-ae-oracle").verdict == UNMEASURED
-    short = findings.gradients_grow(curves[curves["horizon"] <= 1], "sac-ae-oracle", reps=500)
+    short = findings.gradients_grow(curves[curves["horizon"] <= 1], "sac-ae-oracle")
     assert short.verdict == UNSETTLED and "shorter than the H = 3" in short.evidence
 
 
 def saturation(verdicts, all_verdict=None):
-    rows = [dict(env=e, method="sac-ce-oracle", horizons="0, 1, 5", best=1, best_estimate=1.1, best_lo=1.0,
-                 best_hi=1.2, saturating=1, degrades=False, verdict=v) for e, v in verdicts.items()]
+    rows = [dict(env=e, method="sac-ce-oracle", horizons="0, 1, 5", best=1, best_estimate=1.1, best_score=1.05,
+                 best_lo=1.0, best_hi=1.2, saturating=1, degrades=False, verdict=v, n_seeds=3)
+            for e, v in verdicts.items()]
     if all_verdict:
         rows.append({**rows[0], "env": "all", "verdict": all_verdict})
     return pd.DataFrame(rows)
@@ -121,14 +144,14 @@ def test_the_horizon_verdict_on_curves_that_stop_or_keep_rising():
     # which 9 seeds resolve: the claim "stops by about H = 5" does not hold for these curves
     rising = syn.learning_curves(envs=("inverted_pendulum", "hopper"), methods=("sac-ce-oracle",),
                                  horizons=(0, 1, 3, 5, 10), seeds=9, num_evals=10, diverge=False)
-    sat = beyond.saturating_horizon(rising, ["sac-ce-oracle"], reps=300)
+    sat = beyond.saturating_horizon(rising, ["sac-ce-oracle"])
     f = findings.stops_with_horizon(sat, "sac-ce-oracle", "CE stops by about H = 5.")
     assert f.verdict == FAILS and "over all envs: saturating H = 10" in f.evidence
     # the same runs with H = 10 a copy of H = 5: the return stops at H = 5 at the latest
     flat = rising[rising["horizon"] != 10]
     h5 = flat[flat["horizon"] == 5]
     flat = pd.concat([flat, h5.assign(horizon=10, key=h5["key"] + "-10")], ignore_index=True)
-    sat = beyond.saturating_horizon(flat, ["sac-ce-oracle"], reps=300)
+    sat = beyond.saturating_horizon(flat, ["sac-ce-oracle"])
     assert findings.stops_with_horizon(sat, "sac-ce-oracle", "CE stops by about H = 5.").verdict == HOLDS
 
 
@@ -147,20 +170,20 @@ def test_each_pages_findings_on_synthetic_runs():
     # the pages' calls, end to end, on tables of the real shape: every finding gets a verdict,
     # and the ones whose runs are absent say "not measured"
     sac = syn.learning_curves(envs=("inverted_pendulum",), horizons=(0, 1, 5), seeds=3, num_evals=6, diverge=False)
-    sat = beyond.saturating_horizon(sac, ag_methods(sac, "sac"), reps=200)
+    sat = beyond.saturating_horizon(sac, ag_methods(sac, "sac"))
     timing = pd.DataFrame([dict(env="inverted_pendulum", method=m, horizon=h, run_s=s, seeds=3, total_steps=1000,
                                 key=f"{m}{h}", flops_per_update=f)
                            for m, s, f in (("sac-retrace", 30.0, 1e7), ("sac-ce-ensemble", 300.0, 4e7)) for h in (1, 5)])
-    page = findings.continuous(sac, sat, "sac", timing, reps=200)
+    page = findings.continuous(sac, sat, "sac", timing)
     assert set(page) == {"Horizon, CE (oracle)", "Horizon, CE (NN)", "Horizon, Retrace", "Horizon, AE",
                          "Model accuracy, CE", "Model accuracy, AE", "Retrace against CE (NN)"}
     assert all(f.verdict in findings.VERDICTS for f in page.values())
     assert "Time per seed-transition, CE (NN) over Retrace: ×10 at H = 1" in page["Retrace against CE (NN)"].evidence
     assert "FLOPs per update, CE (NN) over Retrace: ×4 at H = 1" in page["Retrace against CE (NN)"].evidence
-    no_flops = findings.continuous(sac, sat, "sac", timing.drop(columns="flops_per_update"), reps=200)
+    no_flops = findings.continuous(sac, sat, "sac", timing.drop(columns="flops_per_update"))
     assert "FLOPs" not in no_flops["Retrace against CE (NN)"].evidence
     only_ce = sac[sac["method"].isin(["sac", "sac-ce-oracle"])]
-    page = findings.continuous(only_ce, beyond.saturating_horizon(only_ce, ["sac-ce-oracle"], reps=200), "sac")
+    page = findings.continuous(only_ce, beyond.saturating_horizon(only_ce, ["sac-ce-oracle"]), "sac")
     assert page["Model accuracy, CE"].verdict == page["Retrace against CE (NN)"].verdict == UNMEASURED
     assert page["Horizon, CE (oracle)"].verdict != UNMEASURED
 
@@ -170,22 +193,31 @@ def test_each_pages_findings_on_synthetic_runs():
 
     gam = syn.learning_curves(envs=("inverted_pendulum",), methods=("sac-ce-oracle",), horizons=(0, 1, 5), seeds=3,
                               num_evals=6, gammas=(0.9, 0.99), diverge=False)
-    disc = findings.discount(gam, ["sac-ce-oracle", "sac-retrace"], reps=200)
+    disc = findings.discount(gam, ["sac-ce-oracle", "sac-retrace"])
     assert "γ = 0.9" in disc["Discount, CE (oracle)"].evidence and "γ = 0.99" in disc["Discount, CE (oracle)"].evidence
     assert disc["Discount, Retrace"].verdict == UNMEASURED
 
 
 def ag_methods(table, agent):
-    from dimreturn.analysis import aggregate as ag
-
     return ag.present_methods(table, agent)
 
 
 def test_particles_against_one_particle():
-    def final(*rows):
-        return pd.DataFrame([dict(method="sac-ce-oracle", horizon=h, estimate=e, lo=lo, hi=hi) for h, e, lo, hi in rows])
-    one = final((0, 1.0, 0.9, 1.1), (1, 1.1, 1.0, 1.2))
-    assert findings.particles_same_return(one, final((1, 1.12, 1.0, 1.25))).verdict == HOLDS
-    assert findings.particles_same_return(one, final((1, 1.6, 1.4, 1.8))).verdict == FAILS
-    assert findings.particles_same_return(one, final((1, 1.3, 1.15, 1.5))).verdict == UNSETTLED
-    assert findings.particles_same_return(one, final()).verdict == UNMEASURED
+    def particles(*rows):
+        return gap(*rows).assign(method="sac-ce-oracle")
+    assert findings.particles_same_return(particles((1, 0.02, -0.05, 0.08))).verdict == HOLDS
+    assert findings.particles_same_return(particles((1, 0.5, 0.3, 0.7))).verdict == FAILS
+    assert findings.particles_same_return(particles((1, -0.5, -0.7, -0.3))).verdict == FAILS
+    unsure = findings.particles_same_return(particles((1, 0.05, -0.15, 0.25)))
+    # two bounds, -0.1 and 0.1: the interval must shrink to the nearer, 0.05 away
+    assert unsure.verdict == UNSETTLED and unsure.seeds == iv.seeds_needed(0.1, 2.0, 0.05)
+    assert findings.particles_same_return(particles()).verdict == UNMEASURED
+
+
+def test_particle_gaps_of_identical_runs_are_zero():
+    t = syn.learning_curves(envs=("inverted_pendulum",), methods=("sac-ce-oracle",), horizons=(0, 1), seeds=3,
+                            num_evals=6, diverge=False)
+    g = ag.particle_gaps(t, t, ["sac-ce-oracle"])
+    assert g["horizon"].tolist() == [1] and g["estimate"].tolist() == [0.0] and g["paper"].tolist() == [0.0]
+    assert g.loc[0, "lo"] < 0 < g.loc[0, "hi"]
+    assert findings.particles_same_return(g).verdict in (HOLDS, UNSETTLED)

@@ -38,14 +38,23 @@ Conventions (the paper leaves them open; these are ours, stated once here):
   (seed, env) pairs at each grid point gets a 95 % stratified-bootstrap CI
   (:func:`rliable.library.get_interval_estimates`, resampling seeds within each env,
   independently per grid point, as rliable does for sample-efficiency curves).
-- **Final performance** per env: ``max_t IQM_seeds(normalized return)``; across envs: the mean
-  (or IQM) of the per-env values. The CI resamples whole seed curves within each env.
+- **Final performance** per env: ``max_t IQM_seeds(normalized return)`` (the paper's statistic);
+  across envs: the mean (or IQM) of the per-env values. It is a point estimate with no interval:
+  a maximum over noisy checkpoints is biased upward, and so is every resample of it.
+- **End-of-training score** per seed (:func:`end_scores`): the seed's mean normalized return
+  over the last :data:`FINAL_WINDOW` (10 %) of its checkpoints. Seeds are independent draws of
+  it, so the IQM over seeds has an interval that covers (Yuen's trimmed-mean t-interval,
+  :mod:`dimreturn.analysis.intervals`), and so has the difference of two runs' IQMs: the
+  statistic that *tests* "H gains over H = 0", "oracle beats NN", "Retrace matches CE (NN)".
+  Across envs: the mean of the per-env IQMs, whatever ``across`` is.
 - **Learning speed** per env: the first logged step at which ``IQM_seeds(normalized return) >=
   1`` (the baseline's best IQM), in % of that env's budget; a run that never gets there scores
   :data:`NEVER_REACHED` = 125 %. The value is censored (the true time is unknown, only
   > 100 %), so 125 is a marker, not an estimate: figures draw everything above 100 % as "not
   reached". Across envs: the mean of the per-env percentages (so one env that never reaches
-  pushes the aggregate up by 25/n_envs points above its reached time, at most).
+  pushes the aggregate up by 25/n_envs points above its reached time, at most). A point
+  estimate, paired with each seed's own first crossing (:func:`reach_percent`), which has an
+  interval.
 - **The same envs at every H.** A method is aggregated over *its* envs, those where it ran some
   H > 0: the baseline's runs in other envs are left out of its H = 0 (so its H = 0 and H > 0
   average the same envs), and a horizon run in only some of them is aggregated over those
@@ -69,6 +78,7 @@ import numpy as np
 import pandas as pd
 from rliable import library as rly
 
+from dimreturn.analysis import intervals as iv
 from dimreturn.config import CONTINUOUS_METHODS
 
 #: Columns that identify a run when a table has no ``key`` column.
@@ -78,7 +88,10 @@ DIVERGED_RULES = ("zero", "last", "drop")
 #: Learning-speed value (in % of the budget) of a run that never reaches the baseline's best IQM.
 NEVER_REACHED = 125.0
 #: Fraction trimmed at each end by the IQM.
-IQM_TRIM = 0.25
+IQM_TRIM = iv.TRIM
+#: Fraction of a run's checkpoints, at its end, over which each seed's end-of-training score is
+#: averaged (:func:`end_scores`).
+FINAL_WINDOW = 0.1
 
 Selector = Mapping[str, Any] | Callable[[pd.DataFrame], pd.Series] | None
 
@@ -491,6 +504,28 @@ def aggregate_curves(table: pd.DataFrame, methods: Sequence[str] | None = None, 
 _ACROSS = {"mean": np.mean, "median": np.median, "iqm": lambda v: float(iqm(np.asarray(v), axis=None))}
 
 
+def final_window(n_checkpoints: int, window: float = FINAL_WINDOW) -> int:
+    """Checkpoints in the end-of-training window: ``window`` of them, at least one."""
+    return max(1, int(round(window * n_checkpoints)))
+
+
+def end_scores(values: np.ndarray, window: float = FINAL_WINDOW) -> np.ndarray:
+    """Each seed's end-of-training score: (seeds, T) -> (seeds,), the mean over its last
+    :func:`final_window` checkpoints."""
+    values = np.asarray(values, float)
+    return values[:, -final_window(values.shape[-1], window):].mean(axis=-1)
+
+
+def reach_percent(values: np.ndarray, steps: np.ndarray, budget: float, *, target: float = 1.0,
+                  never: float = NEVER_REACHED) -> np.ndarray:
+    """Each seed's learning speed: (seeds, T) -> (seeds,), % of ``budget`` at the first
+    checkpoint where the seed's own return reaches ``target``; ``never`` where it never does."""
+    values = np.asarray(values, float)
+    hit = values >= target - 1e-9 * abs(target)
+    pct = 100.0 * np.asarray(steps, float)[hit.argmax(axis=-1)] / budget
+    return np.where(hit.any(axis=-1), pct, never)
+
+
 def _stack(runs: list[RunCurves], budget: Mapping[str, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Runs of one (method, H) as values (seeds, envs, T) padded with -inf (never a max, never
     reaching a target), steps (envs, T) and budgets (envs,)."""
@@ -516,15 +551,48 @@ def _speed(curve: np.ndarray, steps: np.ndarray, budget: np.ndarray, *, target: 
     return np.where(hit.any(axis=-1), pct, never)
 
 
-def _per_env(values: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
-    """IQM over seeds of (seeds, envs, T) values -> (envs, T); ``idx[seed, env]`` resamples."""
-    if idx is not None:
-        values = values[idx.astype(int), np.arange(values.shape[1])[None, :], :]
+def _per_env(values: np.ndarray) -> np.ndarray:
+    """IQM over seeds of (seeds, envs, T) values -> (envs, T)."""
     return iqm(values, axis=0)
 
 
-def _scalar_statistic(table, methods, per_env_fn, name, *, reps, seed, confidence, baseline, metric,
-                      diverged, budget, across, envs, horizons, per_env, **kwargs) -> pd.DataFrame:
+def _seed_final(rc: RunCurves, budget: Mapping[str, int], **_) -> np.ndarray:
+    return end_scores(rc.values)
+
+
+def _seed_speed(rc: RunCurves, budget: Mapping[str, int], *, target: float, never: float) -> np.ndarray:
+    return reach_percent(rc.values, rc.steps, budget[rc.env], target=target, never=never)
+
+
+def _matrix(runs: Sequence[RunCurves], seed_fn, budget, kwargs) -> np.ndarray:
+    """(seeds, envs) per-seed scores of the runs of one (method, H)."""
+    return np.stack([seed_fn(rc, budget, **kwargs) for rc in runs], axis=1)
+
+
+def score_matrices(table: pd.DataFrame, methods: Sequence[str] | None = None, *, baseline: Selector = None,
+                   metric: str = "eval_return", diverged: str = "zero", envs: Sequence[str] | None = None
+                   ) -> dict[tuple[str, int], tuple[list[str], np.ndarray, bool]]:
+    """(method, H) -> (its envs, the (seeds, envs) end-of-training scores of :func:`end_scores`,
+    whether it covers every env of its method), over the method's envs ("The same envs at every
+    H" above)."""
+    _check_rule(diverged, ("zero", "last"))
+    curves = run_curves(table, methods, metric=metric, normalized=True, baseline=baseline, diverged=diverged,
+                        envs=envs)
+    out = {}
+    for (method, horizon), (runs, complete) in _groups(curves).items():
+        _same_seed_count(method, horizon, runs)
+        out[(method, horizon)] = ([rc.env for rc in runs], np.stack([end_scores(rc.values) for rc in runs], 1),
+                                  complete)
+    return out
+
+
+_EMPTY_INTERVAL = iv.Interval(np.nan, np.nan, np.nan, np.nan, np.nan, np.nan, np.nan)
+_SCALAR_COLUMNS = ["method", "horizon", "estimate", "score", "score_lo", "score_hi", "gain", "gain_lo", "gain_hi",
+                   "n_envs", "n_seeds", "complete"]
+
+
+def _scalar_statistic(table, methods, paper_fn, seed_fn, name, *, confidence, baseline, metric, diverged, budget,
+                      across, envs, horizons, per_env, **kwargs) -> pd.DataFrame:
     _check_rule(diverged, ("zero", "last"))
     if across not in _ACROSS:
         raise ValueError(f"across = {across!r}; allowed: {', '.join(_ACROSS)}")
@@ -532,100 +600,154 @@ def _scalar_statistic(table, methods, per_env_fn, name, *, reps, seed, confidenc
                         diverged=diverged, envs=envs, horizons=horizons)
     budget = budget_steps(table, budget)
     if per_env:
-        return pd.DataFrame(
-            [dict(env=rc.env, method=rc.method, horizon=rc.horizon,
-                  **{name: float(per_env_fn(iqm(rc.values, axis=0)[None], rc.steps[None],
-                                            np.array([budget[rc.env]], float), **kwargs)[0])})
-             for rc in curves], columns=["env", "method", "horizon", name])
-    rows, memo = [], {}
+        rows = []
+        for rc in curves:
+            score = iv.iqm_interval(seed_fn(rc, budget, **kwargs), confidence)
+            rows.append(dict(env=rc.env, method=rc.method, horizon=rc.horizon,
+                             **{name: float(paper_fn(iqm(rc.values, axis=0)[None], rc.steps[None],
+                                                     np.array([budget[rc.env]], float), **kwargs)[0])},
+                             score=score.estimate, score_lo=score.lo, score_hi=score.hi))
+        return pd.DataFrame(rows, columns=["env", "method", "horizon", name, "score", "score_lo", "score_hi"])
+    rows = []
     agg = _ACROSS[across]
-    for (method, horizon), (runs, complete) in _groups(curves).items():
+    groups = _groups(curves)
+    for (method, horizon), (runs, complete) in groups.items():
         n_seeds = _same_seed_count(method, horizon, runs)
-        ident = tuple(sorted(rc.key + rc.env for rc in runs))
-        if ident not in memo:
-            values, steps, budgets = _stack(runs, budget)
+        values, steps, budgets = _stack(runs, budget)
+        paper = float(agg(paper_fn(_per_env(values), steps, budgets, **kwargs)))
+        score = iv.iqm_interval(_matrix(runs, seed_fn, budget, kwargs), confidence)
+        gain = _EMPTY_INTERVAL
+        base = {rc.env: rc for rc in groups.get((method, 0), ([], False))[0]}
+        if horizon > 0 and all(rc.env in base for rc in runs):
+            gain = iv.difference(_matrix(runs, seed_fn, budget, kwargs),
+                                 _matrix([base[rc.env] for rc in runs], seed_fn, budget, kwargs), confidence)
+        rows.append(dict(method=method, horizon=horizon, estimate=paper, score=score.estimate, score_lo=score.lo,
+                         score_hi=score.hi, gain=gain.estimate, gain_lo=gain.lo, gain_hi=gain.hi, n_envs=len(runs),
+                         n_seeds=n_seeds, complete=complete))
+    return pd.DataFrame(rows, columns=_SCALAR_COLUMNS)
 
-            def statistic(idx, values=values, steps=steps, budgets=budgets):
-                return np.array([agg(per_env_fn(_per_env(values, idx), steps, budgets, **kwargs))])
-            # Whole seed curves are resampled within each env: bootstrap the seed *indices*.
-            index = np.tile(np.arange(n_seeds, dtype=float)[:, None], (1, len(runs)))
-            memo[ident] = interval_estimate(index, statistic, reps=reps, seed=seed, confidence=confidence)
-        point, interval = memo[ident]
-        rows.append(dict(method=method, horizon=horizon, estimate=float(point[0]), lo=float(interval[0, 0]),
-                         hi=float(interval[1, 0]), n_envs=len(runs), n_seeds=n_seeds, complete=complete))
-    return pd.DataFrame(rows, columns=["method", "horizon", "estimate", "lo", "hi", "n_envs", "n_seeds", "complete"])
 
+def final_performance(table: pd.DataFrame, methods: Sequence[str] | None = None, *, confidence: float = 0.95,
+                      baseline: Selector = None, metric: str = "eval_return", diverged: str = "zero",
+                      across: str = "mean", envs: Sequence[str] | None = None,
+                      horizons: Sequence[int] | None = None, per_env: bool = False) -> pd.DataFrame:
+    """fig:aggregated_final_performance. ``estimate``, the paper's statistic: per env and (method,
+    H) the ``max over logged steps of IQM over seeds of the normalized return`` (the baseline
+    scores exactly 1), across envs the ``across`` ('mean' | 'iqm' | 'median') of the per-env
+    values. It is a point estimate only: a maximum over noisy checkpoints sits above the maximum
+    of the true curve, and resampling seeds cannot give it an interval that covers (the bootstrap's
+    maxima start at the estimate; tests/test_intervals.py measures it).
 
-def final_performance(table: pd.DataFrame, methods: Sequence[str] | None = None, *, reps: int = 2000,
-                      seed: int = 0, confidence: float = 0.95, baseline: Selector = None,
-                      metric: str = "eval_return", diverged: str = "zero", across: str = "mean",
-                      envs: Sequence[str] | None = None, horizons: Sequence[int] | None = None,
-                      per_env: bool = False) -> pd.DataFrame:
-    """fig:aggregated_final_performance. Per env and (method, H): ``max over logged steps of
-    IQM over seeds of the normalized return`` (the baseline scores exactly 1); across envs the
-    ``across`` ('mean' | 'iqm' | 'median') of the per-env values, with a ``confidence``
-    stratified bootstrap CI that resamples whole seed curves within each env. (A maximum over
-    noisy steps is biased upward under resampling, so the percentile CI sits mostly above the
-    point estimate; that is the statistic's nature, not an error.)
+    Beside it, ``score``: each seed's end-of-training score (:func:`end_scores`, its mean over
+    the last :data:`FINAL_WINDOW` of checkpoints, with no choice made on the data), IQM over
+    seeds per env, mean over envs, with its ``confidence`` interval ``score_lo``, ``score_hi``
+    (:func:`dimreturn.analysis.intervals.iqm_interval`); and for H > 0 ``gain``, the score minus
+    the same family's H = 0 score over the same envs, with the interval of that difference
+    (``gain_lo``, ``gain_hi``; :func:`dimreturn.analysis.intervals.difference`): H gains over
+    H = 0 where ``gain_lo > 0``.
 
-    Columns: method, horizon, estimate, lo, hi, n_envs, n_seeds, complete (the cell covers every
-    env of its method: "The same envs at every H" above); with ``per_env``: env, method,
-    horizon, final (no bootstrap)."""
-    return _scalar_statistic(table, methods, _final, "final", reps=reps, seed=seed, confidence=confidence,
+    Columns: method, horizon, estimate, score, score_lo, score_hi, gain, gain_lo, gain_hi, n_envs,
+    n_seeds, complete (the cell covers every env of its method: "The same envs at every H"
+    above); with ``per_env``: env, method, horizon, final, score, score_lo, score_hi."""
+    return _scalar_statistic(table, methods, _final, _seed_final, "final", confidence=confidence,
                              baseline=baseline, metric=metric, diverged=diverged, budget=None, across=across,
                              envs=envs, horizons=horizons, per_env=per_env)
 
 
-def learning_speed(table: pd.DataFrame, methods: Sequence[str] | None = None, *, reps: int = 2000,
-                   seed: int = 0, confidence: float = 0.95, baseline: Selector = None,
-                   metric: str = "eval_return", diverged: str = "zero", target: float = 1.0,
-                   never_reached: float = NEVER_REACHED, budget: Mapping[str, int] | None = None,
-                   across: str = "mean", envs: Sequence[str] | None = None,
-                   horizons: Sequence[int] | None = None, per_env: bool = False) -> pd.DataFrame:
-    """fig:aggregated_learning_speed. Per env and (method, H): the first logged step at which
-    the IQM over seeds of the normalized return reaches ``target`` (1 = the baseline's best
-    IQM), as % of the env's budget (:func:`budget_steps`); ``never_reached`` (125 %) when it
-    never does. Across envs the ``across`` of the per-env percentages, with a stratified
-    bootstrap CI as in :func:`final_performance`.
+def learning_speed(table: pd.DataFrame, methods: Sequence[str] | None = None, *, confidence: float = 0.95,
+                   baseline: Selector = None, metric: str = "eval_return", diverged: str = "zero",
+                   target: float = 1.0, never_reached: float = NEVER_REACHED,
+                   budget: Mapping[str, int] | None = None, across: str = "mean",
+                   envs: Sequence[str] | None = None, horizons: Sequence[int] | None = None,
+                   per_env: bool = False) -> pd.DataFrame:
+    """fig:aggregated_learning_speed. ``estimate``, the paper's statistic: per env and (method,
+    H) the first logged step at which the IQM over seeds of the normalized return reaches
+    ``target`` (1 = the baseline's best IQM), as % of the env's budget (:func:`budget_steps`),
+    ``never_reached`` (125 %) when it never does; across envs the ``across`` of the per-env
+    percentages. A point estimate only, as :func:`final_performance`'s: a first crossing of a
+    noisy IQM curve.
 
-    Columns as :func:`final_performance`; with ``per_env``: env, method, horizon, percent."""
-    return _scalar_statistic(table, methods, _speed, "percent", reps=reps, seed=seed, confidence=confidence,
+    Beside it, ``score``: each seed's own first crossing (:func:`reach_percent`, censored at
+    ``never_reached``), IQM over seeds, mean over envs, with its interval, and ``gain`` (H minus
+    H = 0; negative is faster) with the interval of the difference, as in
+    :func:`final_performance`.
+
+    Columns as :func:`final_performance`; with ``per_env``: env, method, horizon, percent,
+    score, score_lo, score_hi."""
+    return _scalar_statistic(table, methods, _speed, _seed_speed, "percent", confidence=confidence,
                              baseline=baseline, metric=metric, diverged=diverged, budget=budget,
                              across=across, envs=envs, horizons=horizons, per_env=per_env,
                              target=target, never=never_reached)
 
 
-def final_performance_gap(table: pd.DataFrame, oracle: str, ensemble: str, *, reps: int = 2000,
-                          seed: int = 0, confidence: float = 0.95, baseline: Selector = None,
-                          metric: str = "eval_return", diverged: str = "zero", across: str = "mean",
-                          envs: Sequence[str] | None = None) -> pd.DataFrame:
-    """Return gap of model accuracy: final performance (as :func:`final_performance`) of
-    ``oracle`` minus ``ensemble`` at each H > 0 both have in the same envs, with a CI from
-    resampling the two runs' seeds independently within each env.
+GAP_COLUMNS = ["horizon", "estimate", "lo", "hi", "paper", "spread", "components", "n_envs", "n_seeds"]
 
-    Columns: horizon, estimate, lo, hi, n_envs."""
-    _check_rule(diverged, ("zero", "last"))
+
+def _gap_row(horizon: int, x: Sequence[RunCurves], y: Sequence[RunCurves], budget, across, confidence) -> dict:
+    d = iv.difference(np.stack([end_scores(rc.values) for rc in x], axis=1),
+                      np.stack([end_scores(rc.values) for rc in y], axis=1), confidence)
     fn = _ACROSS[across]
-    curves = run_curves(table, [oracle, ensemble], metric=metric, normalized=True, baseline=baseline,
-                        diverged=diverged, envs=envs)
-    by = {(rc.method, rc.horizon, rc.env): rc for rc in curves}
+    paper = [fn(_final(_per_env(_stack(list(runs), budget)[0]), None, None)) for runs in (x, y)]
+    return dict(horizon=int(horizon), estimate=d.estimate, lo=d.lo, hi=d.hi, paper=float(paper[0] - paper[1]),
+                spread=d.spread, components=d.components, n_envs=len(x),
+                n_seeds=min(x[0].values.shape[0], y[0].values.shape[0]))
+
+
+def final_performance_gap(table: pd.DataFrame, oracle: str, ensemble: str, *, confidence: float = 0.95,
+                          baseline: Selector = None, metric: str = "eval_return", diverged: str = "zero",
+                          across: str = "mean", envs: Sequence[str] | None = None,
+                          other: pd.DataFrame | None = None) -> pd.DataFrame:
+    """``oracle`` minus ``ensemble`` at each H > 0 both have in the same envs (the return gap of
+    model accuracy; any two methods): ``estimate``, the difference of the end-of-training scores
+    of :func:`final_performance`, with its ``confidence`` interval ``lo``, ``hi``
+    (:func:`dimreturn.analysis.intervals.difference`, the two runs' seeds independent), and
+    ``paper``, the difference of the paper's statistic (max over training of the IQM, ``across``
+    envs; a point estimate). ``spread`` and ``components`` are the difference's between-seed
+    spread for :func:`dimreturn.analysis.intervals.seeds_needed`. With ``other``, ``ensemble``'s
+    runs come from that table (e.g. the particle runs against the one-particle runs of the same
+    method), each normalized by its own table's baseline.
+
+    Columns: horizon, estimate, lo, hi, paper, spread, components, n_envs, n_seeds."""
+    _check_rule(diverged, ("zero", "last"))
+    kw = dict(metric=metric, normalized=True, baseline=baseline, diverged=diverged, envs=envs)
+    first = run_curves(table, [oracle], **kw)
+    second = run_curves(table if other is None else other, [ensemble], **kw)
+    budget = {**budget_steps(table), **({} if other is None else budget_steps(other))}
+    by_x = {(rc.horizon, rc.env): rc for rc in first}
+    by_y = {(rc.horizon, rc.env): rc for rc in second}
+    order = list(dict.fromkeys(rc.env for rc in first))
     rows = []
-    for h in sorted({rc.horizon for rc in curves if rc.horizon > 0}):
-        pairs = [(by[(oracle, h, e)], by[(ensemble, h, e)]) for e in dict.fromkeys(rc.env for rc in curves)
-                 if (oracle, h, e) in by and (ensemble, h, e) in by]
-        if not pairs:
+    for h in sorted({h for h, _ in by_x if h > 0}):
+        shared = [e for e in order if (h, e) in by_x and (h, e) in by_y]
+        if not shared:
             continue
-        n_o = _same_seed_count(oracle, h, [p[0] for p in pairs])
-        n_e = _same_seed_count(ensemble, h, [p[1] for p in pairs])
+        x, y = [by_x[(h, e)] for e in shared], [by_y[(h, e)] for e in shared]
+        _same_seed_count(oracle, h, x), _same_seed_count(ensemble, h, y)
+        rows.append(_gap_row(h, x, y, budget, across, confidence))
+    return pd.DataFrame(rows, columns=GAP_COLUMNS)
 
-        budget = budget_steps(table)
-        vo, so, bo = _stack([p[0] for p in pairs], budget)
-        ve, se, be = _stack([p[1] for p in pairs], budget)
 
-        def statistic(io, ie, vo=vo, ve=ve, so=so, se=se, bo=bo, be=be):
-            return np.array([fn(_final(_per_env(vo, io), so, bo)) - fn(_final(_per_env(ve, ie), se, be))])
-        idx = [np.tile(np.arange(n, dtype=float)[:, None], (1, len(pairs))) for n in (n_o, n_e)]
-        point, interval = interval_estimate(idx, statistic, reps=reps, seed=seed, confidence=confidence)
-        rows.append(dict(horizon=h, estimate=float(point[0]), lo=float(interval[0, 0]),
-                         hi=float(interval[1, 0]), n_envs=len(pairs)))
-    return pd.DataFrame(rows, columns=["horizon", "estimate", "lo", "hi", "n_envs"])
+def particle_gaps(particles: pd.DataFrame, single: pd.DataFrame, methods: Sequence[str], *,
+                  envs: Sequence[str] | None = None, confidence: float = 0.95) -> pd.DataFrame:
+    """Per method of ``methods`` run in both tables and H > 0: the runs of ``particles`` (several
+    particles per target) minus those of ``single`` (one), each normalized by its own table's
+    baseline, as :func:`final_performance_gap`.
+
+    Columns: method, then those of :func:`final_performance_gap`."""
+    frames = [final_performance_gap(particles, m, m, other=single, envs=envs, confidence=confidence).assign(method=m)
+              for m in methods if m in set(single["method"])]
+    columns = ["method", *GAP_COLUMNS]
+    return pd.concat(frames, ignore_index=True)[columns] if frames else pd.DataFrame(columns=columns)
+
+
+def normalizable(table: pd.DataFrame, agent: str) -> pd.DataFrame:
+    """``table`` without the envs whose ``agent`` H = 0 baseline never scores above 0 (there the
+    normalization by the baseline's best IQM is undefined)."""
+    keep = []
+    for env in dict.fromkeys(table.loc[table["agent"] == agent, "env"]):
+        try:
+            normalization_constants(table[table["env"] == env], agent)
+            keep.append(env)
+        except ValueError:
+            pass
+    return table[table["env"].isin(keep) | (table["agent"] != agent)]

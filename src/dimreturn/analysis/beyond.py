@@ -4,12 +4,13 @@ Plain functions of the tidy learning-curve table of :mod:`dimreturn.analysis.agg
 its conventions (families, normalization by the H = 0 baseline's best IQM, diverged seeds
 scored 0, stratified bootstrap seeded by :func:`~dimreturn.analysis.aggregate.interval_estimate`).
 
-- **Per-seed final score** (:func:`final_scores`): ``final_performance`` takes, per env, the
-  maximum over logged steps of the IQM over seeds; it has no per-seed score of its own. The
-  per-seed score here is each seed's normalized return *at the step where that IQM curve
-  peaks* (the first such step), so the IQM over seeds of these scores is exactly
-  ``final_performance(..., per_env=True)``. (A per-seed maximum over steps would pick each
-  seed's luckiest evaluation and sit above it.)
+- **Per-seed final score** (:func:`final_scores`): the paper's final performance takes, per env,
+  the maximum over logged steps of the IQM over seeds; it has no per-seed score of its own, and
+  a score read at the step where that IQM peaks would carry the same choice made on the data.
+  The per-seed score here is each seed's end-of-training score
+  (:func:`~dimreturn.analysis.aggregate.end_scores`: its mean normalized return over the last
+  10 % of checkpoints), so the IQM over seeds of these scores is the ``score`` column of
+  ``final_performance(..., per_env=True)``.
 - **How sure** (Agarwal et al., 2021, rliable): :func:`improvement_table`, the probability of
   improvement ``P(X > Y)`` of each H over H = 0 and over the previous H of the grid, averaged
   over envs (the tasks), with a stratified-bootstrap CI that resamples the two runs' seeds
@@ -24,9 +25,10 @@ scored 0, stratified bootstrap seeded by :func:`~dimreturn.analysis.aggregate.in
   the timing table has a ``flops_per_update`` column, against the FLOPs of one update counted on
   its jaxpr from the run's config (:mod:`dimreturn.flops`: XLA's own count takes each loop body
   once, so a rollout of H simulator steps would count as one).
-- **Where it stops** (:func:`saturating_horizon`): per env and method, the smallest H whose
-  final IQM lies inside the 95 % CI of the best H's, and what that says about the paper's
-  claim (peak at most H = 5; actor expansion worse for long horizons; DQN no gain).
+- **Where it stops** (:func:`saturating_horizon`): per env and method, the smallest H that the
+  best H does not beat (the 95 % interval of the difference of their end-of-training scores
+  reaches 0), and what that says about the paper's claim (peak at most H = 5; actor expansion
+  worse for long horizons; DQN no gain).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import numpy as np
 import pandas as pd
 
 from dimreturn.analysis import aggregate as ag
+from dimreturn.analysis import intervals as iv
 
 #: Comparisons of :func:`improvement_table`: against H = 0 and against the previous H of the grid.
 COMPARISONS = ("over H=0", "over previous H")
@@ -50,19 +53,19 @@ PAPER_PEAK = 5
 def final_scores(table: pd.DataFrame, methods: Sequence[str] | None = None, *, baseline: ag.Selector = None,
                  metric: str = "eval_return", diverged: str = "zero", envs: Sequence[str] | None = None,
                  horizons: Sequence[int] | None = None) -> pd.DataFrame:
-    """Per env, method, H and seed: the seed's normalized return at the first logged step where
-    the run's IQM over seeds peaks (see the module docstring; the IQM of a run's scores is its
-    ``final_performance(..., per_env=True)`` value). Diverged seeds follow ``diverged``.
+    """Per env, method, H and seed: the seed's end-of-training score
+    (:func:`~dimreturn.analysis.aggregate.end_scores`; see the module docstring), ``step`` the
+    first step of the window it averages. Diverged seeds follow ``diverged``.
 
     Columns: env, method, horizon, key, step, seed, score."""
     ag._check_rule(diverged, ("zero", "last"))
     frames = []
     for rc in ag.run_curves(table, methods, metric=metric, normalized=True, baseline=baseline,
                             diverged=diverged, envs=envs, horizons=horizons):
-        t = int(np.argmax(ag.iqm(rc.values, axis=0)))
         seeds = np.sort(table.loc[table["env"] == rc.env, "seed"].unique())
         frames.append(pd.DataFrame(dict(env=rc.env, method=rc.method, horizon=rc.horizon, key=rc.key,
-                                        step=rc.steps[t], seed=seeds, score=rc.values[:, t])))
+                                        step=rc.steps[-ag.final_window(rc.steps.size)], seed=seeds,
+                                        score=ag.end_scores(rc.values))))
     columns = ["env", "method", "horizon", "key", "step", "seed", "score"]
     return pd.concat(frames, ignore_index=True)[columns] if frames else pd.DataFrame(columns=columns)
 
@@ -225,24 +228,25 @@ def available_costs(timing: pd.DataFrame) -> list[str]:
 
 
 def cost_table(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str] | None = None, *,
-               reps: int = 2000, seed: int = 0, confidence: float = 0.95, baseline: ag.Selector = None,
+               confidence: float = 0.95, baseline: ag.Selector = None,
                metric: str = "eval_return", diverged: str = "zero", across: str = "mean",
                envs: Sequence[str] | None = None) -> pd.DataFrame:
     """At what cost: per method and H, final performance (as
-    :func:`~dimreturn.analysis.aggregate.final_performance`, with its CI) next to its cost, the
+    :func:`~dimreturn.analysis.aggregate.final_performance`: the paper's statistic, and the
+    end-of-training score with its interval) next to its cost, the
     mean over the same envs of :func:`seconds_per_transition` and, where ``timing`` has them, of
     ``flops_per_update`` and ``model_flops_per_update`` (the dynamics model's part of it:
     :func:`dimreturn.flops.with_flops`). Runs are matched to ``timing`` rows by record ``key``;
     an env whose run has no timing row is left out of the cost mean (``n_timed`` counts the
     others).
 
-    Columns: method, horizon, estimate, lo, hi, n_envs, seconds_per_transition,
+    Columns: method, horizon, estimate, score, score_lo, score_hi, n_envs, seconds_per_transition,
     flops_per_update, model_flops_per_update, n_timed, device (the machines that measured the
     times)."""
     if "key" not in timing or "key" not in table:
         raise ValueError("matching runs to their timings needs a 'key' column in both tables")
-    perf = ag.final_performance(table, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
-                                metric=metric, diverged=diverged, across=across, envs=envs)
+    perf = ag.final_performance(table, methods, confidence=confidence, baseline=baseline, metric=metric,
+                                diverged=diverged, across=across, envs=envs)
     t = timing.assign(seconds_per_transition=seconds_per_transition(timing))
     for col in ("flops_per_update", "model_flops_per_update"):
         if col not in t:
@@ -263,7 +267,7 @@ def cost_table(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str]
     costs = pd.DataFrame(rows, index=perf.index,
                          columns=["seconds_per_transition", "flops_per_update", "model_flops_per_update",
                                   "n_timed", "device"])
-    return pd.concat([perf.drop(columns="n_seeds"), costs], axis=1)
+    return pd.concat([perf.drop(columns=["n_seeds", "gain", "gain_lo", "gain_hi"]), costs], axis=1)
 
 
 # ----- where it stops ---------------------------------------------------------------------------
@@ -285,59 +289,77 @@ def _paper_verdict(method: str, grid: Sequence[int], saturating: int, degrades: 
     return claim, ("disagrees" if longest > PAPER_PEAK else "cannot tell")
 
 
-def saturating_horizon(table: pd.DataFrame, methods: Sequence[str] | None = None, *, reps: int = 2000,
-                       seed: int = 0, confidence: float = 0.95, baseline: ag.Selector = None,
-                       metric: str = "eval_return", diverged: str = "zero", across: str = "mean",
-                       envs: Sequence[str] | None = None) -> pd.DataFrame:
+def _difference(x: tuple[list[str], np.ndarray, bool], y: tuple[list[str], np.ndarray, bool],
+                confidence: float) -> iv.Interval:
+    """:func:`~dimreturn.analysis.intervals.difference` of two :func:`~dimreturn.analysis.aggregate.score_matrices`
+    entries, ``y``'s envs put in ``x``'s order."""
+    order = [y[0].index(e) for e in x[0]]
+    return iv.difference(x[1], y[1][:, order], confidence)
+
+
+def saturating_horizon(table: pd.DataFrame, methods: Sequence[str] | None = None, *, confidence: float = 0.95,
+                       baseline: ag.Selector = None, metric: str = "eval_return", diverged: str = "zero",
+                       across: str = "mean", envs: Sequence[str] | None = None) -> pd.DataFrame:
     """Where the return stops: per env and method (and, for a method run in more than one env,
-    aggregated over its envs as ``env = 'all'``, the ``across`` of the per-env values, at the
-    horizons it ran in every one of them: ``complete`` cells), the smallest H of the grid
-    whose final performance (:func:`~dimreturn.analysis.aggregate.final_performance`: max over
-    steps of the IQM normalized return) lies inside the ``confidence`` bootstrap CI of the best
-    H's, i.e. is at least the best's lower bound; the best H itself when its CI lies above
-    its own estimate (a maximum's percentile CI can). H = 0 counts: a saturating H of 0 means
-    no horizon is distinguishable from the baseline.
+    aggregated over its envs as ``env = 'all'``, at the horizons it ran in every one of them:
+    ``complete`` cells), the smallest H of the grid that the best H does not beat. The best H
+    has the highest end-of-training score (:func:`~dimreturn.analysis.aggregate.final_performance`'s
+    ``score``: IQM over seeds, mean over envs); H does not lose to it when the ``confidence``
+    interval of ``score(H) - score(best)`` (:func:`dimreturn.analysis.intervals.difference`)
+    reaches 0. H = 0 counts: a saturating H of 0 means no horizon is told apart from the
+    baseline. ``degrades``: the longest H loses to the best (that interval lies below 0). The
+    paper's statistic (max over training of the IQM, ``across`` envs) is given beside each as a
+    point estimate (``*_estimate``).
 
-    ``degrades``: the longest H's CI lies wholly below the best's. ``claim`` and ``verdict``
-    compare with the paper (section 3): for critic expansion and Retrace "stops by about H = 5"
-    (agrees when the saturating H is at most 5 and below the grid's longest; cannot tell when
-    it is the longest and that is at most 5); for actor expansion "stops before H = 5, or gets
-    worse for long horizons" (agrees when it degrades or saturates below min(5, longest)); for
-    DQN "no gain from longer horizons" (agrees when the saturating H is 0).
+    ``claim`` and ``verdict`` compare with the paper (section 3): for critic expansion and
+    Retrace "stops by about H = 5" (agrees when the saturating H is at most 5 and below the
+    grid's longest; cannot tell when it is the longest and that is at most 5); for actor
+    expansion "stops before H = 5, or gets worse for long horizons" (agrees when it degrades or
+    saturates below min(5, longest)); for DQN "no gain from longer horizons" (agrees when the
+    saturating H is 0).
 
-    Columns: env, method, horizons, best, best_estimate, best_lo, best_hi, saturating,
-    saturating_estimate, baseline_estimate, longest, longest_estimate, longest_hi, degrades,
-    claim, verdict, n_seeds."""
-    kw = dict(reps=reps, seed=seed, confidence=confidence, baseline=baseline, metric=metric, diverged=diverged)
+    Columns: env, method, horizons, best, best_estimate, best_score, best_lo, best_hi, saturating,
+    saturating_estimate, saturating_score, baseline_estimate, longest, longest_estimate,
+    longest_score, longest_lo, longest_hi (the interval of longest minus best), degrades, claim,
+    verdict, n_seeds."""
+    kw = dict(confidence=confidence, baseline=baseline, metric=metric, diverged=diverged)
     methods = list(methods) if methods is not None else ag.present_methods(table)
     present = ag.with_baseline(table, methods, baseline)
     env_list = list(dict.fromkeys(present["env"] if envs is None else [e for e in envs if e in set(present["env"])]))
-    parts = [ag.final_performance(table, methods, envs=[e], **kw).assign(env=e) for e in env_list]
+    skw = dict(baseline=baseline, metric=metric, diverged=diverged)
+    parts = [(e, ag.final_performance(table, methods, envs=[e], **kw), ag.score_matrices(table, methods, envs=[e], **skw))
+             for e in env_list]
     if len(env_list) > 1:  # over the horizons each method ran in all of its envs, where it has several
         both = ag.final_performance(table, methods, envs=env_list, across=across, **kw)
         several = both.groupby("method")["n_envs"].transform("max") > 1
-        parts.append(both[both["complete"].astype(bool) & several].assign(env=ALL_ENVS))
+        parts.append((ALL_ENVS, both[both["complete"].astype(bool) & several],
+                      ag.score_matrices(table, methods, envs=env_list, **skw)))
     rows = []
-    for d in parts:
+    for env, d, matrices in parts:
         for method, m in d.groupby("method", sort=False):
             m = m.sort_values("horizon").set_index("horizon")
             grid = [int(h) for h in m.index]
             if max(grid) == 0:  # no expansion run of this method here: nothing to compare
                 continue
-            best = int(m["estimate"].idxmax())
+            best = int(m["score"].idxmax())
             b = m.loc[best]
-            saturating = min([int(h) for h in m.index[m["estimate"] >= b["lo"]]] + [best])
+            against = {h: _difference(matrices[(method, h)], matrices[(method, best)], confidence) for h in grid}
+            saturating = min([h for h in grid if against[h].hi >= 0] + [best])
             longest = grid[-1]
-            degrades = bool(m.loc[longest, "hi"] < b["lo"])
+            degrades = bool(against[longest].hi < 0)
             claim, verdict = _paper_verdict(method, grid, saturating, degrades)
-            rows.append(dict(env=d["env"].iloc[0], method=method, horizons=", ".join(map(str, grid)), best=best,
-                             best_estimate=b["estimate"], best_lo=b["lo"], best_hi=b["hi"], saturating=saturating,
+            rows.append(dict(env=env, method=method, horizons=", ".join(map(str, grid)), best=best,
+                             best_estimate=b["estimate"], best_score=b["score"], best_lo=b["score_lo"],
+                             best_hi=b["score_hi"], saturating=saturating,
                              saturating_estimate=m.loc[saturating, "estimate"],
+                             saturating_score=m.loc[saturating, "score"],
                              baseline_estimate=m.loc[0, "estimate"] if 0 in m.index else np.nan, longest=longest,
-                             longest_estimate=m.loc[longest, "estimate"], longest_hi=m.loc[longest, "hi"],
-                             degrades=degrades, claim=claim, verdict=verdict, n_seeds=int(m["n_seeds"].min())))
-    out = pd.DataFrame(rows, columns=["env", "method", "horizons", "best", "best_estimate", "best_lo", "best_hi",
-                                      "saturating", "saturating_estimate", "baseline_estimate", "longest",
-                                      "longest_estimate", "longest_hi", "degrades", "claim", "verdict", "n_seeds"])
+                             longest_estimate=m.loc[longest, "estimate"], longest_score=m.loc[longest, "score"],
+                             longest_lo=against[longest].lo, longest_hi=against[longest].hi, degrades=degrades,
+                             claim=claim, verdict=verdict, n_seeds=int(m["n_seeds"].min())))
+    out = pd.DataFrame(rows, columns=["env", "method", "horizons", "best", "best_estimate", "best_score", "best_lo",
+                                      "best_hi", "saturating", "saturating_estimate", "saturating_score",
+                                      "baseline_estimate", "longest", "longest_estimate", "longest_score",
+                                      "longest_lo", "longest_hi", "degrades", "claim", "verdict", "n_seeds"])
     out.attrs["confidence"] = confidence
     return out

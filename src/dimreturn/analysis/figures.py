@@ -298,6 +298,12 @@ def discrete_aggregated(table: pd.DataFrame, methods: Sequence[str] = ("dqn-ce-o
 
 
 # ----- final performance and learning speed -----------------------------------------------------
+#: Where beside each point (the paper's statistic) the per-seed statistic with its interval is drawn.
+_SCORE_OFFSET = 0.22
+_SCORE_POINT = Line2D([], [], marker="D", ms=3, ls="-", lw=1.4, color="#555555", mfc="white",
+                      label="per-seed statistic, 95% CI")
+
+
 def _points_by_method(stats: pd.DataFrame, methods, horizons, ylabel, agent, title, *, ref=None,
                       above=None, ylim=None, never=None):
     pal = horizon_palette(horizons)
@@ -315,8 +321,9 @@ def _points_by_method(stats: pd.DataFrame, methods, horizons, ylabel, agent, tit
                             va="bottom", fontsize=6.5, color="#a05050")
             if 0 in sub.index:
                 b = sub.loc[0]
-                ax.axhspan(b["lo"], b["hi"], color="#000000", alpha=0.07, lw=0, zorder=0)
+                ax.axhspan(b["score_lo"], b["score_hi"], color="#000000", alpha=0.07, lw=0, zorder=0)
                 ax.axhline(b["estimate"], color="#000000", lw=0.8, ls="--", zorder=1, label="_baseline")
+                ax.axhline(b["score"], color="#000000", lw=0.6, ls=":", zorder=1, label="_baseline score")
             elif ref is not None:
                 ax.axhline(ref, color="#000000", lw=0.8, ls="--", zorder=1, label="_reference")
             have = [h for h in horizons if h in sub.index and not _partial(sub.loc[h])]  # comparable ones
@@ -328,10 +335,13 @@ def _points_by_method(stats: pd.DataFrame, methods, horizons, ylabel, agent, tit
                 d = sub.loc[h]
                 hollow = _partial(d)
                 partial |= hollow
-                ax.errorbar([x], [d["estimate"]], yerr=[[d["estimate"] - d["lo"]], [d["hi"] - d["estimate"]]],
-                            fmt="o", ms=5 if h else 6, color=pal[h], ecolor=pal[h], elinewidth=1.6, capsize=0,
-                            label=_h_label(h), zorder=3, mec=pal[h] if hollow else "white",
-                            mfc="white" if hollow else pal[h], mew=1.2 if hollow else 0.6)
+                ax.plot([x], [d["estimate"]], "o", ms=5 if h else 6, color=pal[h], label=_h_label(h), zorder=3,
+                        mec=pal[h] if hollow else "white", mfc="white" if hollow else pal[h],
+                        mew=1.2 if hollow else 0.6)
+                ax.errorbar([x + _SCORE_OFFSET], [d["score"]], yerr=[[d["score"] - d["score_lo"]],
+                                                                    [d["score_hi"] - d["score"]]],
+                            fmt="D", ms=3, color=pal[h], ecolor=pal[h], elinewidth=1.4, capsize=0, zorder=3,
+                            mfc="white", mec=pal[h], mew=1.0, label="_score")
             ax.set_xticks(xs, [str(h) for h in horizons])
             ax.set_xlim(-0.5, len(horizons) - 0.5)
             ax.set_xlabel("rollout horizon H")
@@ -343,45 +353,48 @@ def _points_by_method(stats: pd.DataFrame, methods, horizons, ylabel, agent, tit
             ticks = [t for t in (0, 25, 50, 75, 100) if t < never] + [never]
             axes[0, 0].set_yticks(ticks, [f"{t:g}" if t != never else "never" for t in ticks])
         axes[0, 0].set_ylabel(ylabel)
-        _legend(fig, horizons, agent, extra=[_PARTIAL_POINT] if partial else ())
+        _legend(fig, horizons, agent, extra=[*([_PARTIAL_POINT] if partial else ()), _SCORE_POINT])
     return _finish(fig, title)
 
 
 def final_performance(table: pd.DataFrame, methods: Sequence[str] | None = None, *, agent: str | None = None,
                       horizons: Sequence[int] | None = None, envs: Sequence[str] | None = None,
-                      baseline: ag.Selector = None, reps: int = 2000, seed: int = 0, confidence: float = 0.95,
-                      diverged: str = "zero", across: str = "mean", title: str | None = None
-                      ) -> matplotlib.figure.Figure:
-    """fig:aggregated_final_performance: per method (a panel) and H (a point), the max over
-    training of the IQM normalized return, averaged over envs, with its ``confidence`` bootstrap
-    CI; the dashed line and grey band are H = 0 (the baseline, 1 by construction). Axes: one per
-    method; labelled lines: one per H."""
+                      baseline: ag.Selector = None, confidence: float = 0.95, diverged: str = "zero",
+                      across: str = "mean", title: str | None = None) -> matplotlib.figure.Figure:
+    """fig:aggregated_final_performance: per method (a panel) and H (a point), the paper's
+    statistic, the max over training of the IQM normalized return, averaged over envs (a point
+    estimate: no interval covers it); beside it (a hollow diamond) the end-of-training score of
+    :func:`dimreturn.analysis.aggregate.final_performance` with its ``confidence`` interval. The
+    dashed line is H = 0's max (1 by construction), the dotted line and grey band its score and
+    interval. Axes: one per method; labelled lines: one per H."""
     methods, agent = _default_rows(table, methods, agent)
-    stats = ag.final_performance(table, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
-                                 diverged=diverged, across=across, envs=envs, horizons=horizons)
+    stats = ag.final_performance(table, methods, confidence=confidence, baseline=baseline, diverged=diverged,
+                                 across=across, envs=envs, horizons=horizons)
     horizons = _horizons(stats, horizons)
     return _finish(_points_by_method(stats, methods, horizons,
-                                     f"max IQM normalized return\n({across} over envs, {int(confidence * 100)}% CI)",
-                                     agent, None, ref=1.0), title)
+                                     f"max IQM normalized return ({across} over envs);\n◇ end-of-training score, "
+                                     f"{int(confidence * 100)}% CI", agent, None, ref=1.0), title)
 
 
 def learning_speed(table: pd.DataFrame, methods: Sequence[str] | None = None, *, agent: str | None = None,
                    horizons: Sequence[int] | None = None, envs: Sequence[str] | None = None,
-                   baseline: ag.Selector = None, reps: int = 2000, seed: int = 0, confidence: float = 0.95,
-                   diverged: str = "zero", never_reached: float = ag.NEVER_REACHED, across: str = "mean",
+                   baseline: ag.Selector = None, confidence: float = 0.95, diverged: str = "zero",
+                   never_reached: float = ag.NEVER_REACHED, across: str = "mean",
                    budget: Mapping[str, int] | None = None, title: str | None = None) -> matplotlib.figure.Figure:
     """fig:aggregated_learning_speed: per method and H, env steps until the IQM return first
     reaches the baseline's best IQM, in % of the budget, averaged over envs (an env that never
-    reaches it counts ``never_reached``); above 100 % (red band) means not reached. Axes: one
-    per method; labelled lines: one per H."""
+    reaches it counts ``never_reached``; a point estimate); beside it (a hollow diamond) each
+    seed's own first crossing, IQM over seeds, with its ``confidence`` interval
+    (:func:`dimreturn.analysis.aggregate.learning_speed`'s ``score``); above 100 % (red band)
+    means not reached. Axes: one per method; labelled lines: one per H."""
     methods, agent = _default_rows(table, methods, agent)
-    stats = ag.learning_speed(table, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
-                              diverged=diverged, never_reached=never_reached, across=across, envs=envs,
-                              horizons=horizons, budget=budget)
+    stats = ag.learning_speed(table, methods, confidence=confidence, baseline=baseline, diverged=diverged,
+                              never_reached=never_reached, across=across, envs=envs, horizons=horizons,
+                              budget=budget)
     horizons = _horizons(stats, horizons)
-    top = max(never_reached, float(stats["hi"].max()) if len(stats) else 100.0) + 8
+    top = max(never_reached, float(np.nanmax(stats["score_hi"])) if len(stats) else 100.0) + 8
     return _finish(_points_by_method(stats, methods, horizons,
-                                     f"steps to baseline max IQM\n(% of budget, {across} over envs)",
+                                     f"steps to baseline max IQM\n(% of budget, {across} over envs; ◇ per seed)",
                                      agent, None, above=100.0, ylim=(0, top), never=never_reached), title)
 
 
@@ -592,14 +605,14 @@ def discount_ablation(table: pd.DataFrame, method: str = "sac-ce-oracle", env: s
 # ----- Q2: compounding model error -------------------------------------------------------------
 def compounding_error(table: pd.DataFrame, *, agent: str = "sac", envs: Sequence[str] | None = None,
                       pairs: Sequence[tuple[str, str]] | None = None, last_fraction: float = 0.5,
-                      reps: int = 2000, seed: int = 0, confidence: float = 0.95, title: str | None = None
+                      confidence: float = 0.95, title: str | None = None
                       ) -> matplotlib.figure.Figure:
     """Q2, model error next to its cost in return. Left: the learned model's multi-step
     prediction error (``compounding_error_h<k>`` columns) against rollout depth k, per env: the
     IQM (and 90 % IPR) over every ensemble run, seed and logged step in the last
-    ``last_fraction`` of training. Right: the final-performance gap oracle minus NN (as
-    :func:`dimreturn.analysis.aggregate.final_performance_gap`) per H, for CE and AE, with its
-    bootstrap CI; 0 means the model's error costs nothing. Axes: 2; lines: envs (left), pairs
+    ``last_fraction`` of training. Right: the gap oracle minus NN in end-of-training score (as
+    :func:`dimreturn.analysis.aggregate.final_performance_gap`) per H, for CE and AE, with the
+    interval of the difference; 0 means the model's error costs nothing. Axes: 2; lines: envs (left), pairs
     (right)."""
     err_cols = sorted((c for c in table if re.fullmatch(r"compounding_error_h\d+", c)),
                       key=lambda c: int(c.rsplit("h", 1)[1]))
@@ -644,8 +657,7 @@ def compounding_error(table: pd.DataFrame, *, agent: str = "sac", envs: Sequence
         offsets = np.linspace(-0.12, 0.12, max(len(pairs), 1))
         all_h: list[int] = []
         for off, (oracle, ensemble) in zip(offsets, pairs):
-            gap = ag.final_performance_gap(table, oracle, ensemble, reps=reps, seed=seed, confidence=confidence,
-                                           envs=envs)
+            gap = ag.final_performance_gap(table, oracle, ensemble, confidence=confidence, envs=envs)
             if gap.empty:
                 continue
             all_h = sorted(set(all_h) | set(gap["horizon"]))
@@ -657,7 +669,7 @@ def compounding_error(table: pd.DataFrame, *, agent: str = "sac", envs: Sequence
         if all_h:
             ax_g.set_xticks(np.log2(all_h), [str(h) for h in all_h])
         ax_g.set_xlabel("rollout horizon H")
-        ax_g.set_ylabel("final perf. oracle − NN\n(norm. return, " + f"{int(confidence * 100)}% CI)")
+        ax_g.set_ylabel("end-of-training score oracle − NN\n(norm. return, " + f"{int(confidence * 100)}% CI)")
         ax_g.set_title("Return gap of model accuracy")
         ax_g.legend(loc="best", fontsize=7)
         if not pairs:
@@ -776,20 +788,19 @@ def performance_profiles(table: pd.DataFrame, methods: Sequence[str] | None = No
 
 def cost_of_return(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str] | None = None, *,
                    agent: str | None = None, costs: Sequence[str] | None = None, envs: Sequence[str] | None = None,
-                   baseline: ag.Selector = None, reps: int = 2000, seed: int = 0, confidence: float = 0.95,
-                   diverged: str = "zero", across: str = "mean", title: str | None = None
-                   ) -> matplotlib.figure.Figure:
+                   baseline: ag.Selector = None, confidence: float = 0.95, diverged: str = "zero",
+                   across: str = "mean", title: str | None = None) -> matplotlib.figure.Figure:
     """At what cost (not in the paper): per cost axis (a panel; default
     :func:`dimreturn.analysis.beyond.available_costs`: the measured run time per
     seed-transition, and the FLOPs of one update (:mod:`dimreturn.flops`) where ``timing`` has
-    a ``flops_per_update`` column), each (method, H)'s final performance (as
-    ``final_performance``, ``across`` envs, with its ``confidence`` CI) against its cost
+    a ``flops_per_update`` column), each (method, H)'s end-of-training score (as
+    ``final_performance``'s ``score``, with its ``confidence`` interval) against its cost
     (:func:`dimreturn.analysis.beyond.cost_table`) on a log axis. One line per method through its
     horizons in order, each point marked with its H; H = 0, the shared baseline, in black. The run-time panel names the machine(s) that
     measured the times. Axes: one per cost; labelled containers: H = 0 and one per method."""
     methods, agent = _default_rows(table, methods, agent)
-    stats = beyond.cost_table(table, timing, methods, reps=reps, seed=seed, confidence=confidence, baseline=baseline,
-                              diverged=diverged, across=across, envs=envs)
+    stats = beyond.cost_table(table, timing, methods, confidence=confidence, baseline=baseline, diverged=diverged,
+                              across=across, envs=envs)
     costs = list(costs) if costs is not None else beyond.available_costs(timing)
     colours = dict(zip(methods, [c for c in OKABE_ITO if c != BASELINE_COLOR] * 2))
     devices = sorted({d for ds in stats["device"] for d in str(ds).split(", ") if d})
@@ -807,24 +818,24 @@ def cost_of_return(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[
                 e = m[m["horizon"] > 0]
                 if e.empty:
                     continue
-                ax.plot(m[cost], m["estimate"], color=colours[method], lw=0.9, alpha=0.7, zorder=1,
+                ax.plot(m[cost], m["score"], color=colours[method], lw=0.9, alpha=0.7, zorder=1,
                         label="_connector")
-                x, y, lo, hi = (e[c].to_numpy(float) for c in (cost, "estimate", "lo", "hi"))
+                x, y, lo, hi = (e[c].to_numpy(float) for c in (cost, "score", "score_lo", "score_hi"))
                 ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="o", ms=4, color=colours[method], elinewidth=1.2,
                             capsize=0, label=method_label(method, False), zorder=3, mec="white", mew=0.5)
                 for r in e.itertuples():
-                    ax.annotate(str(r.horizon), (getattr(r, cost), r.estimate), textcoords="offset points",
+                    ax.annotate(str(r.horizon), (getattr(r, cost), r.score), textcoords="offset points",
                                 xytext=(3, 3), fontsize=6, color=colours[method])
             base = d[d["horizon"] == 0].head(1)
             if len(base):
-                x, y, lo, hi = (base[c].to_numpy(float) for c in (cost, "estimate", "lo", "hi"))
+                x, y, lo, hi = (base[c].to_numpy(float) for c in (cost, "score", "score_lo", "score_hi"))
                 ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="*", ms=8, color=BASELINE_COLOR, elinewidth=1.2,
                             capsize=0, label=_h_label(0, agent), zorder=4)
             ax.set_xlabel(beyond.COSTS.get(cost, cost))
             ax.set_title(f"measured on {'; '.join(devices) or 'unknown machine'}" if cost == "seconds_per_transition"
                          else "counted on the update's jaxpr" if cost == "flops_per_update" else cost,
                          fontweight="normal")
-        axes[0, 0].set_ylabel(f"max IQM normalized return\n({across} over envs, {int(confidence * 100)}% CI)")
+        axes[0, 0].set_ylabel(f"end-of-training score\n(IQM, mean over envs, {int(confidence * 100)}% CI)")
         handles = [Line2D([], [], color=BASELINE_COLOR, marker="*", ms=8, ls="", label=_h_label(0, agent))] + [
             Line2D([], [], color=colours[m], marker="o", label=method_label(m, False)) for m in methods]
         fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), handlelength=1.6)

@@ -46,9 +46,11 @@ def _complete(d: pd.DataFrame) -> tuple[pd.DataFrame, str]:
 
 
 def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
-    """fig:aggregated_final_performance in words: per method the best horizon against the
-    baseline (H = 0 is 1 by construction) and the step-to-step changes along H, over the
-    horizons the method ran in all of its envs (the others are named, not compared)."""
+    """fig:aggregated_final_performance in words: per method the best horizon by the paper's
+    statistic (max over training of the IQM; a point estimate) and, for it, the end-of-training
+    score with its interval and the interval of its difference from H = 0 (the test of "H gains
+    over H = 0"); the step-to-step changes along H; over the horizons the method ran in all of
+    its envs (the others are named, not compared)."""
     lines, above, n = [], [], 0  # n: the methods compared along H
     methods = [m for m in stats["method"].unique()]
     for method in methods:
@@ -60,23 +62,30 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
             continue
         n += 1
         best_h = int(exp["estimate"].idxmax())
-        base = d.loc[0] if 0 in d.index else None
         best = exp.loc[best_h]
-        if base is not None:
-            where = ("above the baseline's CI" if best["lo"] > base["hi"] else
-                     "below the baseline's CI" if best["hi"] < base["lo"] else "overlapping the baseline's CI")
+        if 0 in d.index and np.isfinite(best["gain"]):
+            where = ("above the baseline" if best["gain_lo"] > 0 else "below the baseline" if best["gain_hi"] < 0
+                     else "not told apart from the baseline")
+            versus = (f"; minus H=0's {num(d.loc[0, 'score'])}: {num(best['gain'])} (CI {num(best['gain_lo'])} to "
+                      f"{num(best['gain_hi'])}), {where}")
         else:
-            where = "no baseline in the table"
+            versus = "; no baseline in the table"
         steps = [f"H={a}→{b}: {float(d.loc[b, 'estimate'] - d.loc[a, 'estimate']):+.3g}"
                  for a, b in zip(d.index[:-1], d.index[1:])]
-        lines.append(f"**{method_label(method, agent=False)}**: best at H={best_h}, {_ci(best)}, {where}; "
-                     f"longest horizon H={int(exp.index.max())}: {num(exp['estimate'].iloc[-1])}. "
-                     f"Change per step of the grid: {', '.join(steps)}.{partial}")
-        if base is not None and (exp["lo"] > base["hi"]).any():
+        lines.append(f"**{method_label(method, agent=False)}**: best at H={best_h} with {num(best['estimate'])}; its "
+                     f"end-of-training score {num(best['score'])} (CI {num(best['score_lo'])} to "
+                     f"{num(best['score_hi'])}){versus}. Longest horizon H={int(exp.index.max())}: "
+                     f"{num(exp['estimate'].iloc[-1])}. Change per step of the grid: {', '.join(steps)}.{partial}")
+        if (exp["gain_lo"] > 0).any():
             above.append(method_label(method, agent=False))
     head = (f"{len(above)} of {n} expansion method{'s' if n != 1 else ''} "
-            f"{'has' if len(above) == 1 else 'have'} a horizon whose CI lies wholly above the "
-            f"{agent.upper()} baseline's" + (f" ({', '.join(above)})." if above else "."))
+            f"{'has' if len(above) == 1 else 'have'} a horizon that gains over the {agent.upper()} baseline: the 95 % "
+            f"interval of the difference of end-of-training scores lies above 0"
+            + (f" ({', '.join(above)})." if above else ".")
+            + " The best H and the changes along H are the paper's statistic, the maximum over training of the IQM "
+              "normalized return: a point estimate, which no interval over seeds covers; the end-of-training score "
+              "(each seed's mean over the last 10 % of checkpoints, IQM over seeds, mean over envs) is the statistic "
+              "with an interval, and it decides.")
     return head + "\n\n" + _bullets(lines)
 
 
@@ -133,21 +142,27 @@ def particle_counts(curves: pd.DataFrame) -> str:
     return "; ".join(parts) + "."
 
 
-def particles_vs_single(single: pd.DataFrame, particles: pd.DataFrame) -> str:
-    """Final performance with one particle against several per target, per method and H > 0."""
-    merged = single.merge(particles, on=["method", "horizon"], suffixes=("_1", "_p"))
-    merged = merged[merged["horizon"] > 0]
+def particles_vs_single(single: pd.DataFrame, several: pd.DataFrame, gap: pd.DataFrame) -> str:
+    """Final performance with one particle against several per target, per method and H > 0
+    (``final_performance`` tables of each), and the interval of the difference of their
+    end-of-training scores (:func:`dimreturn.analysis.aggregate.particle_gaps`)."""
+    merged = single.merge(several, on=["method", "horizon"], suffixes=("_1", "_p"))
+    merged = merged[merged["horizon"] > 0].merge(gap[["method", "horizon", "estimate", "lo", "hi"]],
+                                                 on=["method", "horizon"])
     if merged.empty:
         return "No method and horizon was run both with one particle and with several."
     lines, better = [], 0
     for method, d in merged.groupby("method", sort=False):
         parts = []
         for _, r in d.sort_values("horizon").iterrows():
-            parts.append(f"H={int(r['horizon'])}: {num(r['estimate_1'])} → {num(r['estimate_p'])}")
-            better += bool(r["lo_p"] > r["hi_1"])
+            parts.append(f"H={int(r['horizon'])}: {num(r['estimate_1'])} → {num(r['estimate_p'])}; end-of-training "
+                         f"score {num(r['score_1'])} → {num(r['score_p'])}, difference {num(r['estimate'])} "
+                         f"(CI {num(r['lo'])} to {num(r['hi'])})")
+            better += bool(r["lo"] > 0)
         lines.append(f"**{method_label(method, agent=False)}** (1 particle → several): {', '.join(parts)}")
-    head = (f"In {better} of {len(merged)} (method, H) pairs the CI with particles lies wholly above the one "
-            f"without.")
+    head = (f"In {better} of {len(merged)} (method, H) pairs the runs with particles score above those without: "
+            f"the 95 % interval of the difference of end-of-training scores lies above 0 (the first numbers are the "
+            f"paper's statistic, max over training of the IQM, a point estimate).")
     return head + "\n\n" + _bullets(lines)
 
 
@@ -249,8 +264,8 @@ def compounding_error(curves: pd.DataFrame, gaps: dict[str, pd.DataFrame], agent
         zero = [int(r["horizon"]) for _, r in gap.iterrows() if r["lo"] <= 0 <= r["hi"]]
         parts = ", ".join(f"H={int(r['horizon'])}: {num(r['estimate'])} (CI {num(r['lo'])} to {num(r['hi'])})"
                           for _, r in gap.iterrows())
-        lines.append(f"{name} oracle − NN final performance: {parts}; the CI includes 0 at "
-                     f"{len(zero)} of {len(gap)} horizons.")
+        lines.append(f"{name} oracle − NN end-of-training score: {parts}; the interval of the difference includes "
+                     f"0 at {len(zero)} of {len(gap)} horizons.")
     return _bullets(lines) if lines else "No ensemble runs with compounding-error columns."
 
 
@@ -301,18 +316,20 @@ def saturating_horizon(stats: pd.DataFrame) -> str:
         parts = []
         for r in d.itertuples():
             place = "aggregated over envs" if r.env == beyond.ALL_ENVS else env_label(r.env)
-            text = f"{place}: H={r.saturating} ({num(r.saturating_estimate)}"
-            text += (f"; best H={r.best}: {num(r.best_estimate)}, CI {num(r.best_lo)} to {num(r.best_hi)})"
+            text = f"{place}: H={r.saturating} ({num(r.saturating_score)}"
+            text += (f"; best H={r.best}: {num(r.best_score)}, CI {num(r.best_lo)} to {num(r.best_hi)})"
                      if r.best != r.saturating else f", the best; CI {num(r.best_lo)} to {num(r.best_hi)})")
             if r.degrades:
-                text += f", H={r.longest} below the best's CI ({num(r.longest_estimate)})"
+                text += (f", H={r.longest} below the best ({num(r.longest_score)}; difference CI {num(r.longest_lo)} "
+                         f"to {num(r.longest_hi)})")
             parts.append(f"{text} — {r.verdict}")
         lines.append(f"**{method_label(method, agent=False)}** (paper: {d['claim'].iloc[0]}; H = "
                      f"{d['horizons'].iloc[0]}): " + "; ".join(parts) + ".")
     per_env = stats[stats["env"] != beyond.ALL_ENVS]
     count = per_env["verdict"].value_counts()
-    head = (f"The saturating horizon is the smallest H whose final performance lies inside the "
-            f"{int(confidence * 100)} % CI of the best H's (H = 0 counts: then no horizon is told apart from the "
+    head = (f"The saturating horizon is the smallest H that the best H does not beat: the "
+            f"{int(confidence * 100)} % interval of the difference of their end-of-training scores (IQM over seeds, "
+            f"mean over envs; the numbers in brackets) reaches 0 (H = 0 counts: then no horizon is told apart from the "
             f"baseline). Against the paper's claim, per env this run agrees in {count.get('agrees', 0)} of "
             f"{len(per_env)} (env, method) pairs, disagrees in {count.get('disagrees', 0)}"
             f" and cannot tell in {count.get('cannot tell', 0)}.")
