@@ -157,12 +157,12 @@ def test_narrative_names_the_best_horizon_of_each_method():
     from dimreturn.analysis import aggregate as ag, narrative, synthetic
 
     table = synthetic.learning_curves(envs=("inverted_pendulum",), seeds=3, num_evals=8, horizons=(0, 1, 3))
-    stats = ag.final_performance(table, reps=100)
+    stats = ag.final_performance(table)
     text = narrative.final_performance(stats)
     for method, d in stats[stats["horizon"] > 0].groupby("method"):
         best = int(d.loc[d["estimate"].idxmax(), "horizon"])
         label = __import__("dimreturn.analysis.figures").analysis.figures.method_label(method, agent=False)
-        assert f"**{label}**: best at H={best}," in text
+        assert f"**{label}**: best at H={best} with" in text
 
 
 def test_narrative_states_the_particles_of_the_runs_or_that_there_are_none():

@@ -221,3 +221,20 @@ def test_particle_gaps_of_identical_runs_are_zero():
     assert g["horizon"].tolist() == [1] and g["estimate"].tolist() == [0.0] and g["paper"].tolist() == [0.0]
     assert g.loc[0, "lo"] < 0 < g.loc[0, "hi"]
     assert findings.particles_same_return(g).verdict in (HOLDS, UNSETTLED)
+
+
+def test_the_books_findings_from_what_is_stored_and_what_would_settle_them():
+    # only sac_main stored: its page gets verdicts, every other page's findings are not measured
+    sac = syn.learning_curves(envs=("inverted_pendulum",), horizons=(0, 1, 5), seeds=3, num_evals=6, diverge=False)
+    pages = findings.of_the_book(lambda grid: sac if grid == "sac_main" else sac.iloc[:0])
+    assert set(pages) == {"diminishing_returns", "discrete", "target_variance", "gradients", "discount",
+                          "target_distributions"}
+    assert pages["diminishing_returns"]["Horizon, CE (oracle)"].verdict != UNMEASURED
+    assert all(f.verdict == UNMEASURED for p in ("discrete", "target_variance", "target_distributions")
+               for f in pages[p].values())
+    table = findings.settle_table(pages)
+    open_ = {(p, n) for p, fs in pages.items() for n, f in fs.items() if f.verdict == UNSETTLED}
+    assert set(zip(table["page"], table["finding"])) == open_
+    assert list(table.columns) == ["page", "finding", "seeds_now", "seeds_needed", "what_would_settle_it"]
+    needed = table["seeds_needed"].dropna().tolist()
+    assert needed == sorted(needed) and all(table["what_would_settle_it"].str.len() > 0)

@@ -461,6 +461,12 @@ def of_the_book(runs: Callable[[str], pd.DataFrame], timing: pd.DataFrame | None
     }
 
 
+def from_store(store, budget: str) -> dict[str, dict[str, Finding]]:
+    """:func:`of_the_book` from the records a results store holds at ``budget`` (read only:
+    nothing is trained; a grid's missing runs are simply absent), without the measured costs."""
+    return of_the_book(lambda grid: store.load_grid(grid, budget).curves)
+
+
 def settle_table(pages: Mapping[str, Mapping[str, Finding]]) -> pd.DataFrame:
     """The findings that are ``not settled``, one row each: the page, the finding, the seeds per
     run it rests on, the seeds per run the measured between-seed spread implies for its interval
