@@ -197,9 +197,9 @@ def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     except ValueError as error:
         print(f"dimreturn sweep: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (sweep.Interrupted): the workers are stopped
         print("dimreturn sweep: interrupted; what finished is stored, the same sweep resumes", file=sys.stderr)
-        return 130
+        return getattr(interrupt, "status", 130)
     return 0 if summary.ok else 1
 
 

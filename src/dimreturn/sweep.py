@@ -203,23 +203,41 @@ def _in_subprocesses(queue: Queue, task: Task, jobs: int, store: Store,
             receive.close()
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, raised in the main thread by :func:`signals_raise`. A KeyboardInterrupt,
+    so that whatever cleans up after Ctrl-C cleans up after either; ``status`` is the exit status
+    the command returns (128 + the signal: 130 for SIGINT, 143 for SIGTERM)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.status = 128 + signum
+
+
 @contextlib.contextmanager
-def _sigterm_raises() -> Iterator[None]:
-    """Within: SIGTERM raises ``SystemExit(143)`` as Ctrl-C raises KeyboardInterrupt, so that the
-    executors clean up (by default SIGTERM ends the sweep at once and its worker processes run
-    on, adopted by init). Python handles signals in the main thread only; elsewhere a no-op."""
+def signals_raise(*signals: int, before: Callable[[int], None] | None = None) -> Iterator[None]:
+    """Within: each of ``signals`` raises :class:`Interrupted`, after ``before(signum)`` if given,
+    so that the ``finally`` blocks below stop what was started (by default SIGTERM ends a
+    process at once and its workers run on, adopted by init). A signal the process ignores
+    (``nohup``, a background job) stays ignored. Python handles signals in the main thread
+    only; elsewhere a no-op."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum, frame):
-        raise SystemExit(128 + signum)
+        if before is not None:
+            before(signum)
+        raise Interrupted(signum)
 
-    previous = signal.signal(signal.SIGTERM, handler)
+    previous = {s: signal.getsignal(s) for s in signals}
+    for s, old in previous.items():
+        if old is not signal.SIG_IGN:
+            signal.signal(s, handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+        for s, old in previous.items():
+            signal.signal(s, old if old is not None else signal.SIG_DFL)
 
 
 class ClusterTask:
@@ -509,7 +527,7 @@ def run_configs(name: str, budget: str, configs: Sequence[Config], *, dropped: S
 
     finished = []
     bar = _Progress(plan, queue, f"{name} @ {budget}", disable=not progress or not plan.order)
-    with _sigterm_raises(), contextlib.closing(outcomes), contextlib.closing(bar):
+    with signals_raise(signal.SIGTERM), contextlib.closing(outcomes), contextlib.closing(bar):
         for outcome in outcomes:
             finished.append(outcome)
             bar.advance(outcome)
