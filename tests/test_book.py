@@ -17,7 +17,10 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
+import sys
+import time
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -191,6 +194,84 @@ def test_stage_leaves_out_missing_prose_pages_but_never_a_notebook(tmp_path):
     (executed_dir / "discount.ipynb").unlink()
     with pytest.raises(FileNotFoundError, match="discount"):
         driver.stage(BUDGET, executed_dir, tmp_path / "again")
+
+
+# ----- an interrupted build ----------------------------------------------------------------------
+
+INTERRUPTED_LINE = "interrupted; what finished is stored, the same command resumes"
+
+
+def book_root(where: Path) -> Path:
+    """A repository root for a build of its own: the sources linked, ``_build`` its own."""
+    where.mkdir()
+    for name in ("_toc.yml", "_config.yml", "notebooks", "book"):
+        (where / name).symlink_to(book.root() / name)
+    return where
+
+
+def records(store: Path) -> dict[str, bytes]:
+    """key -> provenance.json of each record directory in ``store``."""
+    return {p.parent.name: p.read_bytes() for p in store.glob("*/provenance.json")}
+
+
+@pytest.mark.book
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_an_interrupted_book_stops_its_kernel_and_workers_and_says_so_in_one_line(tmp_path, signum):
+    # The first page trains sac_main in two spawned workers of its kernel; once both exist the
+    # driver alone gets the signal (as `kill PID` sends it; Ctrl-C reaches the driver and not the
+    # kernel, which jupyter_client starts in a session of its own).
+    import psutil
+
+    if signal.getsignal(signum) is signal.SIG_IGN:
+        pytest.skip(f"{signum.name} is ignored here, so in the build too")
+    root, store = book_root(tmp_path / "repo"), tmp_path / "store"
+    cmd = [sys.executable, "-m", "dimreturn.book", "--budget", BUDGET, "--only", "diminishing_returns",
+           "--results", str(store)]
+    driver_process = subprocess.Popen(cmd, cwd=root, start_new_session=True, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True)
+    seen: dict[int, psutil.Process] = {}
+
+    def descendants() -> list[psutil.Process]:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            for process in psutil.Process(driver_process.pid).children(recursive=True):
+                seen.setdefault(process.pid, process)
+        return list(seen.values())
+
+    def workers() -> int:
+        count = 0
+        for process in descendants():
+            with contextlib.suppress(psutil.Error):
+                count += "multiprocessing.spawn" in " ".join(process.cmdline())
+        return count
+
+    try:
+        deadline = time.monotonic() + 300  # a loaded 2-core machine starts a kernel and two workers slowly
+        while workers() < 2:
+            assert driver_process.poll() is None, f"the build exited early:\n{driver_process.stdout.read()}"
+            assert time.monotonic() < deadline, "no two sweep workers within 300 s"
+            time.sleep(0.2)
+        time.sleep(3)  # the workers are importing JAX or training
+        stored = records(store)
+        os.kill(driver_process.pid, signum)
+        output, _ = driver_process.communicate(timeout=120)
+        assert driver_process.returncode == 128 + signum, output
+        lines = output.splitlines()
+        assert lines[-1] == f"[1/1] notebooks/diminishing_returns.ipynb ... {INTERRUPTED_LINE}", output
+        assert "Traceback" not in output, output
+        left = []
+        for process in descendants():  # all of them: the kernel, both workers, the resource tracker
+            with contextlib.suppress(psutil.NoSuchProcess):
+                if process.status() != psutil.STATUS_ZOMBIE:
+                    left.append(" ".join(process.cmdline())[:100])
+        assert left == [], f"left running after the build exited: {left}"
+        assert records(store) == stored  # nothing stored after the signal, nothing rewritten
+    finally:  # a failing test must not leave its processes running
+        for process in descendants():
+            with contextlib.suppress(psutil.Error):
+                process.kill()
+        if driver_process.poll() is None:
+            driver_process.kill()
+        driver_process.wait()
 
 
 # ----- the shared session state -------------------------------------------------------------------

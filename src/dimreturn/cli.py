@@ -225,7 +225,8 @@ def add_book_parser(subparsers) -> argparse.ArgumentParser:
 
 def book_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """Run ``dimreturn book`` (:func:`dimreturn.book.driver.make_book`): 0 on success, 1 if a
-    run, a notebook or the build failed, 2 for bad arguments, 130 when interrupted."""
+    run, a notebook or the build failed, 2 for bad arguments, 130 when interrupted (143 for SIGTERM),
+    its kernel and the kernel's workers stopped first."""
     from dimreturn.book.chapters import CHAPTERS, resolve
     from dimreturn.book.driver import make_book
 

@@ -22,18 +22,24 @@
    last budget built).
 
 Figures are written as PNG and PDF to ``_build/figures/<budget>/`` as well.
+
+SIGINT (Ctrl-C) or SIGTERM stops the notebook's kernel and the sweep workers it started
+(:func:`_interrupts_stop`) before the command exits, with status 130 or 143 and one line.
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 from dimreturn.book.chapters import CHAPTERS, Chapter, failed_notebooks_dir, figures_dir, log_dir, root, stage_dir
 from dimreturn.book.page import QuietRun
@@ -121,11 +127,14 @@ def execute(chapter: Chapter, budget: str, results: Path, output: Path, *, execu
         where.mkdir(parents=True, exist_ok=True)
         os.replace(partial, where / f"{chapter.name}.ipynb")
 
+    kernels: list = []  # the kernel papermill starts, for stopping it with its workers on SIGINT/SIGTERM
     try:
-        papermill.execute_notebook(str(chapter.source), str(partial), parameters=parameters, kernel_name="python3",
-                                   cwd=str(root()), progress_bar=False, log_output=log_output,
-                                   request_save_on_cell_execute=False, start_timeout=300,
-                                   kernel_manager_class=_kernel_manager(log_dir(budget) / f"{chapter.name}.kernel.log"))
+        with _interrupts_stop(kernels):
+            papermill.execute_notebook(str(chapter.source), str(partial), parameters=parameters,
+                                       kernel_name="python3", cwd=str(root()), progress_bar=False,
+                                       log_output=log_output, request_save_on_cell_execute=False, start_timeout=300,
+                                       kernel_manager_class=_kernel_manager(
+                                           log_dir(budget) / f"{chapter.name}.kernel.log", kernels))
     except BaseException:
         if partial.exists():
             keep_failed()
@@ -141,22 +150,98 @@ def execute(chapter: Chapter, budget: str, results: Path, output: Path, *, execu
     return final
 
 
-def _kernel_manager(log: Path | None = None):
+def _kernel_manager(log: Path | None = None, started: list | None = None):
     """A kernel manager class whose kernels write their own stderr -- the kernel's log: 'running
     over TCP without encryption' at every start, 'KeyboardInterrupt caught in kernel' at every
     shutdown (jupyter_client interrupts before it asks a kernel to stop) -- to ``log`` instead of
-    the terminal of ``make book``."""
+    the terminal of ``make book``; each kernel it starts is appended to ``started`` (a
+    ``psutil.Process``, for :func:`_interrupts_stop`)."""
+    import psutil
     from jupyter_client.manager import AsyncKernelManager
 
     class QuietKernelManager(AsyncKernelManager):
         async def _async_launch_kernel(self, kernel_cmd, **kw):
             if log is None:
-                return await super()._async_launch_kernel(kernel_cmd, **kw)
-            log.parent.mkdir(parents=True, exist_ok=True)
-            with open(log, "ab") as stderr:  # the kernel process keeps its own descriptor
-                return await super()._async_launch_kernel(kernel_cmd, **{**kw, "stderr": stderr})
+                info = await super()._async_launch_kernel(kernel_cmd, **kw)
+            else:
+                log.parent.mkdir(parents=True, exist_ok=True)
+                with open(log, "ab") as stderr:  # the kernel process keeps its own descriptor
+                    info = await super()._async_launch_kernel(kernel_cmd, **{**kw, "stderr": stderr})
+            if started is not None and getattr(self.provisioner, "pid", None):
+                started.append(psutil.Process(self.provisioner.pid))
+            return info
 
     return QuietKernelManager
+
+
+#: How long an interrupted kernel and its workers have to exit on SIGTERM before they are killed.
+KERNEL_STOP_GRACE_S = 10.0
+
+
+@contextlib.contextmanager
+def _interrupts_stop(kernels: list) -> Iterator[None]:
+    """Within: SIGINT and SIGTERM stop the ``kernels`` (``psutil.Process``) and everything they
+    started, then raise :class:`~dimreturn.sweep.Interrupted`, which leaves only once all of it
+    has exited: no sweep worker outlives the build to store a record nobody waits for.
+
+    jupyter_client starts each kernel in a session of its own, so a kernel's process group holds
+    the kernel, its sweep's spawned workers and multiprocessing's resource tracker, and Ctrl-C
+    in the terminal reaches none of them. Each group gets SIGTERM (a worker's default action:
+    exit at once, a record it had not renamed into place is never stored); what is left after
+    :data:`KERNEL_STOP_GRACE_S` gets SIGKILL, as do descendants that left the group."""
+    import psutil
+
+    from dimreturn.sweep import signals_raise
+
+    stopping: list[psutil.Process] = []
+
+    def stop(signum: int) -> None:
+        # What papermill was waiting for is abandoned, and would be logged below the one line the
+        # interrupted command prints: nbclient's 'Kernel died while waiting for execute reply'
+        # as its cleanup runs the event loop again, asyncio's 'Task exception was never
+        # retrieved' and the cell's traceback at exit.
+        for name in ("asyncio", "papermill", "traitlets"):
+            logging.getLogger(name).disabled = True
+        for kernel in kernels:
+            with contextlib.suppress(psutil.Error):
+                stopping.extend([kernel, *kernel.children(recursive=True)])
+                os.killpg(os.getpgid(kernel.pid), signal.SIGTERM)
+        for process in stopping:
+            with contextlib.suppress(psutil.Error):
+                process.terminate()
+
+    try:
+        with signals_raise(signal.SIGINT, signal.SIGTERM, before=stop):
+            yield
+    except KeyboardInterrupt:
+        # A second Ctrl-C must not cut this short: the wait is bounded, and ends in SIGKILL.
+        previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            for process in _still_running(stopping, KERNEL_STOP_GRACE_S):
+                with contextlib.suppress(psutil.Error):
+                    process.kill()
+            _still_running(stopping, KERNEL_STOP_GRACE_S)
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        raise
+
+
+def _still_running(processes, timeout: float) -> list:
+    """The ``psutil.Process`` es that have not exited within ``timeout`` seconds (a zombie has:
+    it only waits to be reaped, by init if its parent is gone)."""
+    import psutil
+
+    def running(process) -> bool:
+        try:
+            return process.status() != psutil.STATUS_ZOMBIE
+        except psutil.Error:  # gone (psutil also tells a reused pid from the process)
+            return False
+
+    deadline = time.monotonic() + timeout
+    while (alive := [p for p in processes if running(p)]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return alive
 
 
 def output_problems(path: Path) -> list[str]:
@@ -276,21 +361,34 @@ def make_book(budget: str, results: Path, chapters: Sequence[Chapter] = CHAPTERS
     (``train-only``, with ``deadline``, ``estimate`` and ``run_fn`` as in :func:`train_only`),
     execute their notebooks (``no-build``), or execute them and render the book (``build``).
     Returns the command's exit status: 0, 1 if a run, a notebook or the build failed, 130 if
-    training was interrupted."""
+    interrupted by SIGINT (Ctrl-C), 143 by SIGTERM -- each after stopping the kernel and the
+    runs it had started (:func:`_interrupts_stop`), with one line on stderr."""
+    from dimreturn.sweep import signals_raise
+
     if mode not in MODES:
         raise ValueError(f"mode {mode!r} is not allowed; allowed: {', '.join(MODES)}")
+    try:
+        with signals_raise(signal.SIGINT, signal.SIGTERM):  # the jupyter-book subprocess is stopped too
+            return _make_book(budget, results, chapters, mode, executor, jobs, log_output, deadline, estimate,
+                              run_fn, now)
+    except KeyboardInterrupt as interrupt:
+        print(INTERRUPTED, file=sys.stderr)
+        return getattr(interrupt, "status", 130)
+
+
+#: The line an interrupted ``dimreturn book`` prints.
+INTERRUPTED = "interrupted; what finished is stored, the same command resumes"
+
+
+def _make_book(budget, results, chapters, mode, executor, jobs, log_output, deadline, estimate, run_fn, now) -> int:
     now = time.time() if now is None else now
     print(f"dimreturn book at budget '{budget}' ({budget_summary(budget)}); results store {results}", flush=True)
     print(outlook(budget, results, chapters, jobs=jobs, deadline=deadline, estimate=estimate, now=now), flush=True)
     if mode == "dry-run":
         return 0
     if mode == "train-only":
-        try:
-            summary = train_only(budget, results, chapters, executor=executor, jobs=jobs, deadline=deadline,
-                                 estimate=estimate, run_fn=run_fn)
-        except KeyboardInterrupt:
-            print("interrupted; what finished is stored, the same command resumes", file=sys.stderr)
-            return 130
+        summary = train_only(budget, results, chapters, executor=executor, jobs=jobs, deadline=deadline,
+                             estimate=estimate, run_fn=run_fn)
         return 0 if summary.ok else 1
     source = stage_dir(budget)
     executed = source / "notebooks"
