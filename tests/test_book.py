@@ -180,6 +180,25 @@ def test_narrative_states_the_particles_of_the_runs_or_that_there_are_none():
     assert "no runs with more than one particle" in narrative.particle_counts(runs[runs["horizon"] == 0])
 
 
+def test_a_dry_run_of_the_book_reports_a_corrupt_record_and_moves_nothing(tmp_path, capsys):
+    from sweep_fakes import fake_result
+
+    from dimreturn.cli import main
+    from dimreturn.store import CorruptRecordWarning, Store
+
+    store = tmp_path / "results"
+    config = driver.grid_configs("quick")["sac_main"][0]
+    Store(store).save(fake_result(config))
+    metrics = store / config.key / "metrics.parquet"
+    metrics.write_bytes(metrics.read_bytes()[:100])
+    before = {p: p.read_bytes() if p.is_file() else None for p in sorted(store.rglob("*"))}
+    with pytest.warns(CorruptRecordWarning, match=f"{config.key} is invalid.*left in place"):
+        assert main(["book", "--budget", "quick", "--dry-run", "--results", str(store)]) == 0
+    runs = len(driver.grid_configs("quick")["sac_main"])
+    assert f"  sac_main: {runs} runs, 0 stored, {runs} missing" in capsys.readouterr().out  # counted missing
+    assert {p: p.read_bytes() if p.is_file() else None for p in sorted(store.rglob("*"))} == before
+
+
 def test_stage_leaves_out_missing_prose_pages_but_never_a_notebook(tmp_path):
     executed_dir = tmp_path / "executed"
     executed_dir.mkdir()

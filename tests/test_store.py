@@ -301,3 +301,38 @@ def test_record_failure_in_an_unwritable_store_reports_instead_of_raising(tmp_pa
     file.write_text("mine")
     assert Store(file).record_failure(Config(env="inverted_pendulum", budget="smoke"), "boom") is None
     assert file.read_text() == "mine"
+
+
+def tree(root: Path) -> dict[str, bytes | None]:
+    """Every path under ``root``: a file's bytes, None for a folder."""
+    return {str(p.relative_to(root)): None if p.is_dir() else p.read_bytes() for p in sorted(root.rglob("*"))}
+
+
+def test_a_read_only_store_reports_an_invalid_record_and_leaves_it_where_it_is(tmp_path):
+    Store(tmp_path / "r").save(fake_result(BASE))
+    _truncate_parquet(tmp_path / "r" / BASE.key)
+    before = tree(tmp_path)
+    reader = Store(tmp_path / "r", read_only=True)
+    with pytest.warns(CorruptRecordWarning, match=f"record {BASE.key} is invalid .*metrics.parquet unreadable.*left in place"):
+        assert not reader.has(BASE)
+    with pytest.warns(CorruptRecordWarning):
+        assert reader.load(BASE) is None
+    assert [q.key for q in reader.quarantined] == [BASE.key, BASE.key]
+    with pytest.raises(StoreNotWritable, match="read-only"):
+        reader.save(fake_result(Config(env="inverted_pendulum", budget="smoke")))
+    assert reader.record_failure(BASE, "boom") is None
+    reader.check_writable()
+    Store(tmp_path / "new" / "store", read_only=True).check_writable()  # creatable: fine, and not created
+    assert tree(tmp_path) == before
+
+
+def test_a_read_only_store_refuses_the_locations_a_writing_one_refuses_with_the_same_line(tmp_path):
+    file = tmp_path / "results.txt"
+    file.write_text("mine")
+    for where in (file, file / "below", read_only_folder(tmp_path), read_only_folder(tmp_path) / "below"):
+        with pytest.raises(StoreNotWritable) as writing:
+            Store(where).check_writable()
+        with pytest.raises(StoreNotWritable) as reading:
+            Store(where, read_only=True).check_writable()
+        assert str(reading.value) == str(writing.value)
+    assert file.read_text() == "mine"

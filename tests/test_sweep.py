@@ -519,6 +519,42 @@ def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypat
     assert file.read_text() == "mine"
 
 
+def test_cli_dry_run_refuses_the_locations_the_real_run_refuses_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    def no_training(config, progress=False):
+        raise AssertionError("trained in a dry run or into a bad store")
+
+    monkeypatch.setattr(sweep_module, "train_run", no_training)
+    file = tmp_path / "results.txt"
+    file.write_text("mine")
+    for where in (file, file / "below"):
+        for command in (["sweep", "sac_main"], ["book"]):
+            real = ["--train-only"] if command == ["book"] else []
+            assert dimreturn_main([*command, *real, "--budget", "smoke", "--results", str(where)]) == 2
+            refused = capsys.readouterr().err
+            assert dimreturn_main([*command, "--dry-run", "--budget", "smoke", "--results", str(where)]) == 2
+            assert capsys.readouterr().err == refused and refused.count("\n") == 1, refused
+    assert file.read_text() == "mine"
+    # A store that does not exist yet is fine, and a dry run does not create it.
+    assert cli("sac_main", "--dry-run", "--budget", "smoke", "--results", str(tmp_path / "new" / "r")) == 0
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_dry_run_reports_a_corrupt_record_and_leaves_it_in_place(tmp_path, capsys):
+    results = tmp_path / "results"
+    run(tmp_path, methods=TWO_METHODS)
+    victim = SMOKE_TWO[1]
+    data = (results / victim.key / "metrics.parquet").read_bytes()
+    (results / victim.key / "metrics.parquet").write_bytes(data[:100])
+    before = {p: p.read_bytes() if p.is_file() else None for p in sorted(results.rglob("*"))}
+    with pytest.warns(CorruptRecordWarning, match=f"{victim.key} is invalid.*left in place"):
+        assert cli("sac_main", "--dry-run", "--budget", "smoke", "--results", str(results),
+                   "--horizons", *map(str, H), "--methods", *TWO_METHODS) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert sum(line.startswith("missing  ") for line in listed) == 1 and f"missing  {describe(victim)}" in \
+        "\n".join(listed)  # counted missing: the real run reruns it
+    assert {p: p.read_bytes() if p.is_file() else None for p in sorted(results.rglob("*"))} == before
+
+
 def test_cli_rejects_a_negative_horizon_before_any_training(capsys):
     with pytest.raises(SystemExit) as exited:
         dimreturn_main(["run", "--env", "inverted_pendulum", "--horizon", "-1"])

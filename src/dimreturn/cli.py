@@ -35,13 +35,14 @@ def _nonneg_int(name: str):
     return parse
 
 
-def _writable(command: str, option: str, where: str | Path) -> bool:
+def _writable(command: str, option: str, where: str | Path, dry_run: bool = False) -> bool:
     """Whether the results store at ``where`` can hold records; if not, one line on stderr says
-    why, naming ``option`` (the command then exits 2, before any training)."""
+    why, naming ``option`` (the command then exits 2, before any training). ``dry_run``: the
+    same answer, found without creating anything."""
     from dimreturn.store import Store, StoreNotWritable
 
     try:
-        Store(where).check_writable()
+        Store(where, read_only=dry_run).check_writable()
     except StoreNotWritable as error:
         print(f"dimreturn {command}: error: argument {option}: {error}", file=sys.stderr)
         return False
@@ -181,7 +182,7 @@ def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
                      seeds=args.seeds)
     now = time.time()
     plan = planning(args, parser, now)
-    if not args.dry_run and not _writable("sweep", "--results", args.results):
+    if not _writable("sweep", "--results", args.results, dry_run=args.dry_run):
         return 2
     try:
         if args.dry_run:
@@ -238,7 +239,7 @@ def book_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     now = time.time()
     plan = planning(args, parser, now)
     results = resolve(args.results)
-    if not args.dry_run and not _writable("book", "--results", results):  # before any notebook trains
+    if not _writable("book", "--results", results, dry_run=args.dry_run):  # before any notebook trains
         return 2
     mode = ("dry-run" if args.dry_run else "train-only" if args.train_only else
             "no-build" if args.no_build else "build")

@@ -129,11 +129,16 @@ def _unflatten(flat: Mapping[str, np.ndarray]) -> dict[str, Any]:
 
 
 class Store:
-    """A directory of run records, one per :attr:`Config.key`. Safe for concurrent writers."""
+    """A directory of run records, one per :attr:`Config.key`. Safe for concurrent writers.
 
-    def __init__(self, root: str | os.PathLike):
+    ``read_only``: what a dry run reads through; an invalid record is reported (a
+    :class:`CorruptRecordWarning`) and counted as missing, but left where it is, and writing
+    raises."""
+
+    def __init__(self, root: str | os.PathLike, *, read_only: bool = False):
         self.root = Path(root)  # created by the first write; reading a missing store finds nothing
-        #: Records this object found invalid and moved aside, in order.
+        self.read_only = read_only
+        #: Records this object found invalid and moved aside (read-only: would move aside), in order.
         self.quarantined: list[Quarantined] = []
 
     def path(self, config: Config) -> Path:
@@ -230,10 +235,23 @@ class Store:
     def check_writable(self) -> None:
         """Raise :class:`StoreNotWritable` unless records can be written under the root (created
         if missing), so that a bad location fails before any training; then remove the staging
-        leftovers of writes killed long ago (fresh ones may be another writer's, kept)."""
+        leftovers of writes killed long ago (fresh ones may be another writer's, kept). A
+        read-only store (a dry run) asks the same and leaves everything as it was: the nearest
+        existing folder of the root must take a folder (one is made and removed at once; the
+        permission bits do not tell, for root or a read-only mount), and nothing is created or
+        cleaned up."""
         root = self.root
         if root.exists() and not root.is_dir():
             raise StoreNotWritable(f"{root} is a file, not a directory")
+        if self.read_only:
+            existing = next(p for p in (root, *root.parents) if p.exists())
+            try:
+                if not existing.is_dir():
+                    raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR))
+                os.rmdir(tempfile.mkdtemp(prefix=".writable-", dir=existing))
+            except OSError as error:
+                raise StoreNotWritable(f"{root} is not a writable directory ({error.strerror or error})") from None
+            return
         try:
             (root / ".tmp").mkdir(parents=True, exist_ok=True)
             for folder in (root, root / ".tmp"):  # a record is staged in one and renamed into the other
@@ -256,6 +274,8 @@ class Store:
         """
         config = result.config
         key = config.key
+        if self.read_only:
+            raise StoreNotWritable(f"{self.root} was opened read-only (a dry run): run {key} is not stored")
         problems = _metrics_problems(result.metrics, config)
         if problems:
             raise ValueError(f"refusing to store run {key} ({config.method}, {config.env}): {'; '.join(problems)}")
@@ -296,8 +316,10 @@ class Store:
 
     def record_failure(self, config: Config, error: BaseException | str) -> Path | None:
         """Keep a failed run's config and traceback in ``failures/``; return the log's path, or
-        None where the store cannot be written (the failure is then only reported, never raised:
+        None where the store cannot be written or is read-only (the failure is then only reported, never raised:
         it must not hide the run's own error)."""
+        if self.read_only:
+            return None
         text = error if isinstance(error, str) else "".join(
             traceback.format_exception(type(error), error, error.__traceback__))
         folder = self.root / "failures"
@@ -368,6 +390,12 @@ class Store:
 
     def _quarantine(self, key: str, problems: Iterable[str]) -> None:
         problems = tuple(problems)
+        if self.read_only:  # reported, not moved: the real run moves it aside and reruns it
+            self.quarantined.append(Quarantined(key, self.root / key, problems))
+            warnings.warn(CorruptRecordWarning(
+                f"record {key} is invalid ({'; '.join(problems)}); left in place (read-only), "
+                f"a real run moves it to {self.root / '.corrupt'} and reruns it"), stacklevel=3)
+            return
         aside = self.root / ".corrupt"
         aside.mkdir(exist_ok=True)
         target = aside / f"{key}-{_stamp()}"

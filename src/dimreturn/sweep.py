@@ -549,7 +549,7 @@ def dry_run(grid: str | Grid, budget: str, results: str | Path, *, jobs: int = 1
     the budget drops, and the plan's summary line (:meth:`~dimreturn.plan.Plan.summary`)."""
     grid = get_grid(grid)
     resolved = grid.resolve(budget, **overrides)
-    store = Store(results)
+    store = Store(results, read_only=True)  # an invalid record is reported, not moved
     missing = [c for c in resolved.configs if not store.has(c)]
     missing_keys = {c.key for c in missing}
     plan = plan_deadline(missing, estimate or default_estimate, jobs, deadline, time.time() if now is None else now)

@@ -55,7 +55,7 @@ def grid_configs(budget: str, chapters: Iterable[Chapter] = CHAPTERS) -> dict[st
 
 
 def outlook(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, *, jobs: int = 2,
-            deadline: float | None = None, estimate=None, now: float | None = None) -> str:
+            deadline: float | None = None, estimate=None, now: float | None = None, read_only: bool = False) -> str:
     """What the book's grids need, printed before anything trains (all that ``--dry-run`` prints).
 
     Per grid of ``chapters``: its runs, how many are stored, what the missing ones take at
@@ -64,12 +64,13 @@ def outlook(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, 
     ``deadline`` (a ``time.time()``), what fits it -- and, without one, what the notebooks take
     training grid by grid, each run by the first page that needs it. The runs without an
     estimate and those left out for the deadline are named. ``estimate``: the cost table
-    (default :func:`dimreturn.costs.estimate`)."""
+    (default :func:`dimreturn.costs.estimate`). ``read_only`` (``--dry-run``): an invalid record
+    is reported and counted missing but not moved aside (:class:`~dimreturn.store.Store`)."""
     from dimreturn.plan import default_estimate, hours, plan_deadline
     from dimreturn.store import Store
     from dimreturn.sweep import describe
 
-    store, estimate = Store(results), estimate or default_estimate
+    store, estimate = Store(results, read_only=read_only), estimate or default_estimate
     now = time.time() if now is None else now
     stored: dict[str, bool] = {}
     distinct: dict[str, Config] = {}
@@ -383,7 +384,8 @@ INTERRUPTED = "interrupted; what finished is stored, the same command resumes"
 def _make_book(budget, results, chapters, mode, executor, jobs, log_output, deadline, estimate, run_fn, now) -> int:
     now = time.time() if now is None else now
     print(f"dimreturn book at budget '{budget}' ({budget_summary(budget)}); results store {results}", flush=True)
-    print(outlook(budget, results, chapters, jobs=jobs, deadline=deadline, estimate=estimate, now=now), flush=True)
+    print(outlook(budget, results, chapters, jobs=jobs, deadline=deadline, estimate=estimate, now=now,
+                  read_only=mode == "dry-run"), flush=True)
     if mode == "dry-run":
         return 0
     if mode == "train-only":
