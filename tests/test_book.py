@@ -199,6 +199,26 @@ def test_a_dry_run_of_the_book_reports_a_corrupt_record_and_moves_nothing(tmp_pa
     assert {p: p.read_bytes() if p.is_file() else None for p in sorted(store.rglob("*"))} == before
 
 
+@pytest.mark.parametrize("budget", ["smoke", "quick"])
+def test_the_dry_run_header_states_the_steps_each_env_runs(tmp_path, capsys, budget):
+    from dimreturn.cli import main
+    from dimreturn.config import DISCRETE_ENVS, ENVS, Config
+
+    assert main(["book", "--budget", budget, "--dry-run", "--results", str(tmp_path / "r")]) == 0
+    header = capsys.readouterr().out.splitlines()[0]
+    caps = re.search(r"env steps capped at (.*?)(, \d+ checkpoints per run|\); results store)", header).group(1)
+    stated = {}
+    if re.fullmatch(r"[\d,]+", caps):  # one cap for every env
+        stated = {env: int(caps.replace(",", "")) for env in ENVS}
+    for count, envs in re.findall(r"([\d,]+) \(([^)]*)\)", caps):
+        stated.update({env: int(count.replace(",", "")) for env in envs.split(", ")})
+    for env, count in re.findall(r"; (\w+) the paper's ([\d,]+)", caps):
+        stated[env] = int(count.replace(",", ""))
+    runs = {env: Config(env=env, agent="dqn" if env in DISCRETE_ENVS else "sac", budget=budget).total_steps
+            for env in ENVS}
+    assert stated == runs, header
+
+
 def test_stage_leaves_out_missing_prose_pages_but_never_a_notebook(tmp_path):
     executed_dir = tmp_path / "executed"
     executed_dir.mkdir()

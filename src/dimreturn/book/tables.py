@@ -7,7 +7,21 @@ from __future__ import annotations
 import os
 
 from dimreturn.book.chapters import resolve
-from dimreturn.config import BUDGET_NAMES, BUDGETS, Config
+from dimreturn.config import BUDGET_NAMES, BUDGETS, ENV_PRESETS, ENVS, Config
+
+
+def steps_caps(caps: dict[str, int]) -> str:
+    """A budget's step caps in words: ``96`` when one cap holds for every env, else each cap with
+    its envs (in :data:`~dimreturn.config.ENVS` order), and the paper's count of those it leaves."""
+    if set(caps) == set(ENVS) and len(set(caps.values())) == 1:
+        return f"{next(iter(caps.values())):,}"
+    by_cap: dict[int, list[str]] = {}
+    for env in ENVS:
+        if env in caps:
+            by_cap.setdefault(caps[env], []).append(env)
+    text = ", ".join(f"{cap:,} ({', '.join(envs)})" for cap, envs in sorted(by_cap.items()))
+    uncapped = [env for env in ENVS if env not in caps]
+    return text + "".join(f"; {env} the paper's {ENV_PRESETS[env].total_steps:,}" for env in uncapped)
 
 
 def budget_summary(budget: str) -> str:
@@ -15,8 +29,7 @@ def budget_summary(budget: str) -> str:
     spec = BUDGETS[budget]
     words = [f"{spec.seeds} seeds per run", f"{spec.eval_envs} evaluation episodes per checkpoint"]
     if spec.steps_cap:
-        caps = sorted(set(spec.steps_cap.values()))
-        words.append("env steps capped at " + (f"{caps[0]:,}" if len(caps) == 1 else "per env (see Budgets)"))
+        words.append("env steps capped at " + steps_caps(spec.steps_cap))
     if spec.num_evals:
         words.append(f"{spec.num_evals} checkpoints per run")
     if budget == "paper":
