@@ -561,6 +561,44 @@ def test_cli_rejects_a_negative_horizon_before_any_training(capsys):
     assert exited.value.code == 2 and "--horizon must be at least 0, got -1" in capsys.readouterr().err
 
 
+def test_an_option_that_does_not_apply_is_refused_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    def no_training(config, progress=False):
+        raise AssertionError("trained although an option does not apply")
+
+    monkeypatch.setattr(sweep_module, "train_run", no_training)
+    out = tmp_path / "r"
+    for expansion in ("none", "retrace"):
+        argv = ["run", "--env", "inverted_pendulum", "--agent", "sac", "--model", "ensemble", "--budget", "smoke",
+                "--out", str(out)] + (["--expansion", expansion, "--horizon", "3"] if expansion != "none" else [])
+        assert dimreturn_main(argv) == 2
+        assert capsys.readouterr().err == ("dimreturn run: error: argument --model: allowed only with --expansion "
+                                           f"critic or actor (--expansion {expansion} uses no model)\n")
+    assert not out.exists()
+
+
+def test_an_expansion_at_horizon_0_says_it_is_the_baseline(tmp_path, monkeypatch, capsys):
+    from dimreturn.config import Config
+
+    baseline = Config(env="inverted_pendulum", agent="sac", budget="smoke")  # what H = 0 trains, whatever else
+    monkeypatch.setattr(sweep_module, "train_run", FakeRun(str(tmp_path / "m")))
+    assert dimreturn_main(["run", "--env", "inverted_pendulum", "--expansion", "critic", "--model", "ensemble",
+                           "--particles", "2", "--horizon", "0", "--budget", "smoke", "--out", str(tmp_path / "r")]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == ("dimreturn run: --expansion critic at --horizon 0 is the baseline, plain SAC without expansion "
+                     f"or model: sac inverted_pendulum H=0 [{baseline.key}]")
+    assert Store(tmp_path / "r").keys() == [baseline.key]
+
+    for dry in ([], ["--dry-run"]):
+        assert cli("sac_main", *dry, "--budget", "smoke", "--results", str(tmp_path / "s"), "--methods", "ce-oracle",
+                   "--horizons", "0", "1", "--run-fn", "sweep_fakes:quick_run", "--no-jax-cache") == 0
+        first = capsys.readouterr().out.splitlines()[0]
+        assert first == ("dimreturn sweep: --methods ce-oracle at H = 0 is the baseline, plain SAC without expansion "
+                         f"or model: sac inverted_pendulum H=0 [{baseline.key}]")
+    assert cli("sac_main", "--dry-run", "--budget", "smoke", "--results", str(tmp_path / "s"), "--methods",
+               "ce-oracle", "--horizons", "1") == 0
+    assert "baseline" not in capsys.readouterr().out  # no H = 0 run asked for, nothing to say
+
+
 def test_a_preempted_cluster_task_is_requeued_as_the_same_config():
     """submitit calls ``checkpoint`` on preemption or timeout and submits what it returns: the same
     task on the same config, whose run resumes from its own checkpoint (tests/test_checkpoint.py)."""

@@ -94,6 +94,20 @@ def planning(args: argparse.Namespace, parser: argparse.ArgumentParser, now: flo
         parser.error(str(error))
 
 
+#: The expansions that roll out a dynamics model (``--model`` applies to these only).
+MODEL_BASED = ("critic", "actor")
+
+
+def baseline_run(*configs) -> str:
+    """What an expansion asked for at H = 0 trains, in words: the baseline, which every method
+    shares (:class:`~dimreturn.config.Config` stores H = 0 as the plain agent, so one record)."""
+    from dimreturn.sweep import describe
+
+    agents = sorted({c.agent.upper() for c in configs})
+    runs = "; ".join(describe(c) for c in configs)
+    return f"the baseline, plain {' and '.join(agents)} without expansion or model: {runs}"
+
+
 # ----- dimreturn run -----------------------------------------------------------------------------
 def add_run_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("run", help="train one config (all its seeds in one program) and store its record")
@@ -102,7 +116,8 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--expansion", default="none", choices=EXPANSIONS)
     p.add_argument("--model", default=None, choices=MODELS,
                    help="dynamics model of critic/actor expansion (default oracle; not allowed with others)")
-    p.add_argument("--horizon", type=_nonneg_int("horizon"), default=0)
+    p.add_argument("--horizon", type=_nonneg_int("horizon"), default=0,
+                   help="rollout horizon H (default 0: the baseline, whatever --expansion says)")
     p.add_argument("--particles", type=_nonneg_int("particles"), default=1)
     p.add_argument("--gamma", type=float, default=None, help="discount (default: the env's paper preset)")
     p.add_argument("--seeds", type=_nonneg_int("seeds"), default=None, help="default: the budget's")
@@ -118,8 +133,12 @@ def run_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from dimreturn.config import Config
     from dimreturn.sweep import run_and_store
 
+    if args.model is not None and args.expansion not in MODEL_BASED:
+        print(f"dimreturn run: error: argument --model: allowed only with --expansion {' or '.join(MODEL_BASED)} "
+              f"(--expansion {args.expansion} uses no model)", file=sys.stderr)
+        return 2
     try:
-        model = args.model or ("oracle" if args.expansion in ("critic", "actor") else None)
+        model = args.model or ("oracle" if args.expansion in MODEL_BASED else None)
         config = Config(env=args.env, agent=args.agent, expansion=args.expansion, model=model,
                         horizon=args.horizon, particles=args.particles, gamma=args.gamma,
                         seeds=args.seeds, budget=args.budget)
@@ -128,6 +147,8 @@ def run_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 2
     if not _writable("run", "--out", args.out):
         return 2
+    if args.expansion != "none" and args.horizon == 0:
+        print(f"dimreturn run: --expansion {args.expansion} at --horizon 0 is {baseline_run(config)}", flush=True)
 
     outcome = run_and_store(config, args.out, progress=not args.no_progress)
     where = Path(args.out) / config.key
@@ -176,6 +197,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
 def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """Run ``dimreturn sweep``; 0 if no run failed, 1 if some failed, 2 for bad arguments, 130
     when interrupted (143 for SIGTERM)."""
+    from dimreturn.grids import get_grid
     from dimreturn.sweep import ClusterOptions, dry_run, sweep
 
     overrides = dict(envs=args.envs, horizons=args.horizons, methods=args.methods, gammas=args.gammas,
@@ -185,6 +207,11 @@ def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     if not _writable("sweep", "--results", args.results, dry_run=args.dry_run):
         return 2
     try:
+        if args.methods:  # an expansion method asked for at H = 0 gets the shared baseline: say so
+            baseline = [c for c in get_grid(args.grid).resolve(args.budget, **overrides).configs if c.horizon == 0]
+            if baseline:
+                print(f"dimreturn sweep: --methods {' '.join(args.methods)} at H = 0 is "
+                      f"{baseline_run(*baseline)}", flush=True)
         if args.dry_run:
             print(dry_run(args.grid, args.budget, args.results, jobs=args.jobs, deadline=plan["deadline"],
                           estimate=plan["estimate"], now=now, **overrides))
