@@ -617,3 +617,34 @@ def test_a_stored_record_names_the_load_of_the_machine_as_its_run_started(tmp_pa
     assert outcome.status == "done"
     load = Store(tmp_path / "r").provenance(SMOKE[0])["load_before"]
     assert isinstance(load, float) and load >= 0.0
+
+
+def test_a_new_record_states_the_cpu_instruction_set_and_xla_settings_it_was_computed_with(tmp_path, monkeypatch):
+    import hashlib
+    from importlib import metadata
+
+    import jax  # noqa: F401  (a run imports it; the record describes its backend)
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX2")
+    config = GRIDS["sac_main"].configs("smoke")[0]  # smoke compiles with options of its own
+    assert config.compiler_options
+    sweep_module.run_and_store(config, tmp_path / "r", run_fn=FakeRun(str(tmp_path / "m")), compilation_cache=False)
+    prov = Store(tmp_path / "r").provenance(config)
+
+    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    flags = sorted(set(next((line.split(":", 1)[1].split() for line in text.splitlines()
+                             if line.startswith("flags")), [])))
+    features = prov["cpu_features"]
+    assert features["flags_count"] == len(flags)
+    assert features["flags_sha256"] == (hashlib.sha256(" ".join(flags).encode()).hexdigest()[:16] if flags else None)
+    assert set(features["simd"]) <= set(flags) and ("avx2" in flags) == ("avx2" in features["simd"])
+    # The levels of XLA:CPU's --xla_cpu_max_isa, lowest first (its help text), by cpuinfo flag.
+    levels = ["sse4_2", "avx", "avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_fp16"]
+    names = ["SSE4_2", "AVX", "AVX2", "AVX512", "AVX512_VNNI", "AVX512_BF16", "AMX", "AMX_FP16"]
+    had = len(levels) if all(f in flags for f in levels) else next(i for i, f in enumerate(levels) if f not in flags)
+    assert features["isa"] == (names[had - 1] if had else None)
+    xla = prov["xla"]
+    assert xla["flags"] == "--xla_cpu_max_isa=AVX2"
+    assert xla["compiler_options"] == config.compiler_options
+    assert xla["jax_config"]["jax_enable_x64"] is False and xla["platform_version"]
+    assert xla["jaxlib_git"] and prov["packages"]["jaxlib"] == metadata.version("jaxlib")

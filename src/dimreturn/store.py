@@ -6,7 +6,8 @@
     root/<key>/metrics.parquet    tidy curves: seed, step, one column per metric
     root/<key>/provenance.json    key, schema version, budget, timings, attempts (processes
                                   the run took, see dimreturn.checkpoint), seed fates, code
-                                  version, packages, device (see dimreturn.provenance), the
+                                  version, packages, device, CPU instruction set and XLA
+                                  settings (see dimreturn.provenance), the
                                   load average as the run started (sweep.run_and_store)
     root/<key>/extras.npz         optional: arrays the run returned in RunResult.extras
     root/.tmp/                    records being written

@@ -142,7 +142,7 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
             if result.config.key != config.key:
                 raise ValueError(f"the run function returned a result for config {result.config.key}, "
                                  f"not {config.key}")
-            store.save(result, {**provenance.collect(), "load_before": load_before})
+            store.save(result, {**provenance.collect(config.compiler_options), "load_before": load_before})
         checkpoint.remove(config)
     except Exception as error:
         return _failed(store, config, error)
