@@ -501,13 +501,25 @@ def test_python_dash_m_entry_point(tmp_path):
     assert "discount at smoke: gammas 0.9, 0.99 left out" in out.stdout
 
 
-def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypatch, capsys):
-    def no_training(config, progress=False):
-        raise AssertionError("trained although the store cannot be written")
+@pytest.fixture
+def no_training(monkeypatch):
+    """dimreturn.train.run replaced by one that fails the test: a refused command trains nothing."""
+    def refuse(config, progress=False):
+        raise AssertionError(f"trained {describe(config)} although the command is refused")
 
-    monkeypatch.setattr(sweep_module, "train_run", no_training)
+    monkeypatch.setattr(sweep_module, "train_run", refuse)
+
+
+@pytest.fixture
+def a_file(tmp_path) -> Path:
+    """A file where a results store might be named; the tests check it is left as it was."""
     file = tmp_path / "results.txt"
     file.write_text("mine")
+    return file
+
+
+def test_cli_bad_output_locations_exit_2_before_any_training(a_file, no_training, capsys):
+    file = a_file
     assert dimreturn_main(["run", "--env", "inverted_pendulum", "--budget", "smoke", "--out", str(file)]) == 2
     assert capsys.readouterr().err.strip() == f"dimreturn run: error: argument --out: {file} is a file, not a directory"
     assert dimreturn_main(["run", "--env", "inverted_pendulum", "--budget", "smoke", "--out", str(file / "x")]) == 2
@@ -519,13 +531,9 @@ def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypat
     assert file.read_text() == "mine"
 
 
-def test_cli_dry_run_refuses_the_locations_the_real_run_refuses_and_writes_nothing(tmp_path, monkeypatch, capsys):
-    def no_training(config, progress=False):
-        raise AssertionError("trained in a dry run or into a bad store")
-
-    monkeypatch.setattr(sweep_module, "train_run", no_training)
-    file = tmp_path / "results.txt"
-    file.write_text("mine")
+def test_cli_dry_run_refuses_the_locations_the_real_run_refuses_and_writes_nothing(tmp_path, a_file, no_training,
+                                                                                    capsys):
+    file = a_file
     for where in (file, file / "below"):
         for command in (["sweep", "sac_main"], ["book"]):
             real = ["--train-only"] if command == ["book"] else []
@@ -561,11 +569,7 @@ def test_cli_rejects_a_negative_horizon_before_any_training(capsys):
     assert exited.value.code == 2 and "--horizon must be at least 0, got -1" in capsys.readouterr().err
 
 
-def test_an_option_that_does_not_apply_is_refused_before_anything_is_written(tmp_path, monkeypatch, capsys):
-    def no_training(config, progress=False):
-        raise AssertionError("trained although an option does not apply")
-
-    monkeypatch.setattr(sweep_module, "train_run", no_training)
+def test_an_option_that_does_not_apply_is_refused_before_anything_is_written(tmp_path, no_training, capsys):
     out = tmp_path / "r"
     for expansion in ("none", "retrace"):
         argv = ["run", "--env", "inverted_pendulum", "--agent", "sac", "--model", "ensemble", "--budget", "smoke",
