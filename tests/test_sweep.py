@@ -501,13 +501,25 @@ def test_python_dash_m_entry_point(tmp_path):
     assert "discount at smoke: gammas 0.9, 0.99 left out" in out.stdout
 
 
-def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypatch, capsys):
-    def no_training(config, progress=False):
-        raise AssertionError("trained although the store cannot be written")
+@pytest.fixture
+def no_training(monkeypatch):
+    """dimreturn.train.run replaced by one that fails the test: a refused command trains nothing."""
+    def refuse(config, progress=False):
+        raise AssertionError(f"trained {describe(config)} although the command is refused")
 
-    monkeypatch.setattr(sweep_module, "train_run", no_training)
+    monkeypatch.setattr(sweep_module, "train_run", refuse)
+
+
+@pytest.fixture
+def a_file(tmp_path) -> Path:
+    """A file where a results store might be named; the tests check it is left as it was."""
     file = tmp_path / "results.txt"
     file.write_text("mine")
+    return file
+
+
+def test_cli_bad_output_locations_exit_2_before_any_training(a_file, no_training, capsys):
+    file = a_file
     assert dimreturn_main(["run", "--env", "inverted_pendulum", "--budget", "smoke", "--out", str(file)]) == 2
     assert capsys.readouterr().err.strip() == f"dimreturn run: error: argument --out: {file} is a file, not a directory"
     assert dimreturn_main(["run", "--env", "inverted_pendulum", "--budget", "smoke", "--out", str(file / "x")]) == 2
@@ -519,10 +531,76 @@ def test_cli_bad_output_locations_exit_2_before_any_training(tmp_path, monkeypat
     assert file.read_text() == "mine"
 
 
+def test_cli_dry_run_refuses_the_locations_the_real_run_refuses_and_writes_nothing(tmp_path, a_file, no_training,
+                                                                                    capsys):
+    file = a_file
+    for where in (file, file / "below"):
+        for command in (["sweep", "sac_main"], ["book"]):
+            real = ["--train-only"] if command == ["book"] else []
+            assert dimreturn_main([*command, *real, "--budget", "smoke", "--results", str(where)]) == 2
+            refused = capsys.readouterr().err
+            assert dimreturn_main([*command, "--dry-run", "--budget", "smoke", "--results", str(where)]) == 2
+            assert capsys.readouterr().err == refused and refused.count("\n") == 1, refused
+    assert file.read_text() == "mine"
+    # A store that does not exist yet is fine, and a dry run does not create it.
+    assert cli("sac_main", "--dry-run", "--budget", "smoke", "--results", str(tmp_path / "new" / "r")) == 0
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_dry_run_reports_a_corrupt_record_and_leaves_it_in_place(tmp_path, capsys):
+    results = tmp_path / "results"
+    run(tmp_path, methods=TWO_METHODS)
+    victim = SMOKE_TWO[1]
+    data = (results / victim.key / "metrics.parquet").read_bytes()
+    (results / victim.key / "metrics.parquet").write_bytes(data[:100])
+    before = {p: p.read_bytes() if p.is_file() else None for p in sorted(results.rglob("*"))}
+    with pytest.warns(CorruptRecordWarning, match=f"{victim.key} is invalid.*left in place"):
+        assert cli("sac_main", "--dry-run", "--budget", "smoke", "--results", str(results),
+                   "--horizons", *map(str, H), "--methods", *TWO_METHODS) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert sum(line.startswith("missing  ") for line in listed) == 1 and f"missing  {describe(victim)}" in \
+        "\n".join(listed)  # counted missing: the real run reruns it
+    assert {p: p.read_bytes() if p.is_file() else None for p in sorted(results.rglob("*"))} == before
+
+
 def test_cli_rejects_a_negative_horizon_before_any_training(capsys):
     with pytest.raises(SystemExit) as exited:
         dimreturn_main(["run", "--env", "inverted_pendulum", "--horizon", "-1"])
     assert exited.value.code == 2 and "--horizon must be at least 0, got -1" in capsys.readouterr().err
+
+
+def test_an_option_that_does_not_apply_is_refused_before_anything_is_written(tmp_path, no_training, capsys):
+    out = tmp_path / "r"
+    for expansion in ("none", "retrace"):
+        argv = ["run", "--env", "inverted_pendulum", "--agent", "sac", "--model", "ensemble", "--budget", "smoke",
+                "--out", str(out)] + (["--expansion", expansion, "--horizon", "3"] if expansion != "none" else [])
+        assert dimreturn_main(argv) == 2
+        assert capsys.readouterr().err == ("dimreturn run: error: argument --model: allowed only with --expansion "
+                                           f"critic or actor (--expansion {expansion} uses no model)\n")
+    assert not out.exists()
+
+
+def test_an_expansion_at_horizon_0_says_it_is_the_baseline(tmp_path, monkeypatch, capsys):
+    from dimreturn.config import Config
+
+    baseline = Config(env="inverted_pendulum", agent="sac", budget="smoke")  # what H = 0 trains, whatever else
+    monkeypatch.setattr(sweep_module, "train_run", FakeRun(str(tmp_path / "m")))
+    assert dimreturn_main(["run", "--env", "inverted_pendulum", "--expansion", "critic", "--model", "ensemble",
+                           "--particles", "2", "--horizon", "0", "--budget", "smoke", "--out", str(tmp_path / "r")]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == ("dimreturn run: --expansion critic at --horizon 0 is the baseline, plain SAC without expansion "
+                     f"or model: sac inverted_pendulum H=0 [{baseline.key}]")
+    assert Store(tmp_path / "r").keys() == [baseline.key]
+
+    for dry in ([], ["--dry-run"]):
+        assert cli("sac_main", *dry, "--budget", "smoke", "--results", str(tmp_path / "s"), "--methods", "ce-oracle",
+                   "--horizons", "0", "1", "--run-fn", "sweep_fakes:quick_run", "--no-jax-cache") == 0
+        first = capsys.readouterr().out.splitlines()[0]
+        assert first == ("dimreturn sweep: --methods ce-oracle at H = 0 is the baseline, plain SAC without expansion "
+                         f"or model: sac inverted_pendulum H=0 [{baseline.key}]")
+    assert cli("sac_main", "--dry-run", "--budget", "smoke", "--results", str(tmp_path / "s"), "--methods",
+               "ce-oracle", "--horizons", "1") == 0
+    assert "baseline" not in capsys.readouterr().out  # no H = 0 run asked for, nothing to say
 
 
 def test_a_preempted_cluster_task_is_requeued_as_the_same_config():
@@ -543,3 +621,34 @@ def test_a_stored_record_names_the_load_of_the_machine_as_its_run_started(tmp_pa
     assert outcome.status == "done"
     load = Store(tmp_path / "r").provenance(SMOKE[0])["load_before"]
     assert isinstance(load, float) and load >= 0.0
+
+
+def test_a_new_record_states_the_cpu_instruction_set_and_xla_settings_it_was_computed_with(tmp_path, monkeypatch):
+    import hashlib
+    from importlib import metadata
+
+    import jax  # noqa: F401  (a run imports it; the record describes its backend)
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX2")
+    config = GRIDS["sac_main"].configs("smoke")[0]  # smoke compiles with options of its own
+    assert config.compiler_options
+    sweep_module.run_and_store(config, tmp_path / "r", run_fn=FakeRun(str(tmp_path / "m")), compilation_cache=False)
+    prov = Store(tmp_path / "r").provenance(config)
+
+    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    flags = sorted(set(next((line.split(":", 1)[1].split() for line in text.splitlines()
+                             if line.startswith("flags")), [])))
+    features = prov["cpu_features"]
+    assert features["flags_count"] == len(flags)
+    assert features["flags_sha256"] == (hashlib.sha256(" ".join(flags).encode()).hexdigest()[:16] if flags else None)
+    assert set(features["simd"]) <= set(flags) and ("avx2" in flags) == ("avx2" in features["simd"])
+    # The levels of XLA:CPU's --xla_cpu_max_isa, lowest first (its help text), by cpuinfo flag.
+    levels = ["sse4_2", "avx", "avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_fp16"]
+    names = ["SSE4_2", "AVX", "AVX2", "AVX512", "AVX512_VNNI", "AVX512_BF16", "AMX", "AMX_FP16"]
+    had = len(levels) if all(f in flags for f in levels) else next(i for i, f in enumerate(levels) if f not in flags)
+    assert features["isa"] == (names[had - 1] if had else None)
+    xla = prov["xla"]
+    assert xla["flags"] == "--xla_cpu_max_isa=AVX2"
+    assert xla["compiler_options"] == config.compiler_options
+    assert xla["jax_config"]["jax_enable_x64"] is False and xla["platform_version"]
+    assert xla["jaxlib_git"] and prov["packages"]["jaxlib"] == metadata.version("jaxlib")
