@@ -14,6 +14,10 @@ Per task (``dimreturn.envs.locomotion``) and Brax pipeline (positional, spring, 
   between the floor and 3 m, no body faster than 50 m/s (range of torso heights and the largest
   speed shown).
 
+``--tasks`` prints, per task, the authors' definition (which ours is) beside Brax 0.14's env of
+the same name, read from both systems, and the deviations that remain
+(``dimreturn.envs.locomotion.deviations``): book/measured/locomotion_tasks.md.
+
 Prints markdown. Stepping uses one core; run nothing heavy alongside for clean numbers.
 """
 
@@ -80,12 +84,73 @@ def random_episode(env: envs.Env, batch: int = 8) -> dict:
                                                      and np.nanmax(speed) < 50))
 
 
+def _values(xs, digits=3) -> str:
+    xs = [round(float(x), digits) for x in np.ravel(xs)]
+    return str(xs[0]) if len(set(xs)) == 1 else ", ".join(map(str, xs))
+
+
+def floor_contacts(sys) -> int:
+    """Geoms that collide with the floor, by MuJoCo's rule (contype_i & conaffinity_j or the reverse)."""
+    contype, conaffinity = np.asarray(sys.geom_contype), np.asarray(sys.geom_conaffinity)
+    floor = int(np.flatnonzero(np.asarray(sys.geom_type) == 0)[0])  # the plane
+    return sum(bool((contype[g] & conaffinity[floor]) or (contype[floor] & conaffinity[g]))
+               for g in range(len(contype)) if g != floor)
+
+
+def task_table(name: str) -> str:
+    """The authors' definition (ours) against Brax 0.14's env of the same name, from both systems."""
+    ours = envs.make(name).brax_env
+    theirs = brax.envs.get_environment(name, backend=ours.backend)
+    task, a = locomotion.TASKS[name], vars(theirs)
+    z = task.healthy_z
+    rows = [
+        ("simulator step (s) x substeps", f"{float(ours.dt):.3f} x {ours._n_frames}",
+         f"{float(theirs.dt):.3f} x {theirs._n_frames}"),
+        ("body masses (kg), torso first", _values(ours.sys.link.inertia.mass), _values(theirs.sys.link.inertia.mass)),
+        ("body inertias (spherical, kg m^2)", _values(ours.sys.link.inertia.i[:, 0, 0], 4),
+         _values(theirs.sys.link.inertia.i[:, 0, 0], 4) + " (from the geoms)"),
+        ("actuator strength", _values(ours.sys.actuator.gear), _values(theirs.sys.actuator.gear)),
+        ("torque applied", "-action" if task.torque_sign < 0 else "+action", "+action"),
+        ("joint damping", _values(ours.sys.link.constraint_ang_damping), _values(theirs.sys.link.constraint_ang_damping)),
+        ("friction", _values(ours.sys.geom_friction[:, 0]), _values(theirs.sys.geom_friction[:, 0])),
+        ("geoms that collide with the floor", f"{floor_contacts(ours.sys)} of {ours.sys.ngeom - 1}",
+         f"{floor_contacts(theirs.sys)} of {theirs.sys.ngeom - 1}"),
+        ("reward", f"{'centre-of-mass' if task.forward == 'com' else 'torso'} x-velocity"
+         + (f" + {task.healthy_reward:g}" if task.healthy_reward else "") + f" - {task.ctrl_cost:g} |a|^2",
+         "torso x-velocity" + (f" + {a['_healthy_reward']:g}" if a.get("_healthy_reward") else "")
+         + f" - {a['_ctrl_cost_weight']:g} |a|^2"),
+        ("termination", "none" if z is None else f"torso z outside ({z[0]:g}, {z[1]:g})",
+         "none" if "_healthy_z_range" not in a else
+         f"torso z outside {a['_healthy_z_range']}" + (f", torso angle outside {a['_healthy_angle_range']}"
+                                                       if "_healthy_angle_range" in a else "")
+         + (f", any joint state outside {a['_healthy_state_range']}" if "_healthy_state_range" in a else "")),
+        ("observation", f"{ours.observation_size} numbers: torso z, quaternion, joint angles, torso velocity"
+         + (", torso angular velocity" if task.observe_angular_velocity else "") + ", joint velocities",
+         f"{theirs.observation_size} numbers: q without x, qd"),
+        ("reset noise, joint angles and velocities", f"U(+-{task.reset_noise:g})",
+         f"U(+-{a['_reset_noise_scale']:g}) on q" + (", N(0, 0.1^2) on qd" if name == "halfcheetah" else
+                                                       ", U(+-0.005) on qd")
+         + ", root joints included"),
+    ]
+    lines = [f"**{name}** (pipeline `{ours.backend}`)", "",
+             "| | the authors' task (ours) | Brax 0.14's env of the same name |", "|---|---|---|"]
+    lines += [f"| {k} | {v} | {w} |" for k, v, w in rows]
+    lines += ["", "Remaining deviations from the authors' task:", ""]
+    lines += [f"- {d}" for d in locomotion.deviations(name)]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--envs", nargs="*", default=list(locomotion.TASKS), choices=list(locomotion.TASKS))
     parser.add_argument("--backends", nargs="*", default=list(locomotion.BACKENDS), choices=list(locomotion.BACKENDS))
     parser.add_argument("--no-update", action="store_true", help="skip the SAC-CE update column (its compile is slow)")
+    parser.add_argument("--tasks", action="store_true", help="the task-definition tables")
     args = parser.parse_args(argv)
+    if args.tasks:
+        print("<!-- benchmarks/locomotion.py --tasks -->")
+        print("\n".join(task_table(name) for name in args.envs))
+        return
     print(f"<!-- benchmarks/locomotion.py; jax {jax.__version__}, {jax.devices()[0].device_kind}, "
           f"{time.strftime('%Y-%m-%d')} -->")
     print("| task | backend | dt | sim steps/s, batch 128 | SAC-CE H=3 update, batch 256 (CPU s) "

@@ -82,13 +82,10 @@ def deviations(name: str) -> list[str]:
         "simulator: Brax 0.14's pipeline, not Brax 0.0.12's pbd solver (its successor is `positional`); "
         "the pipeline's own solver constants (constraint stiffness, Baumgarte factor, mass scaling) are "
         "those of Brax 0.14's asset",
-        "each body's centre of mass sits at its MJCF body frame (Brax v1 put it at the body's origin, "
-        "which for Brax 0.14's converted bodies is the same frame)",
-        "contacts: every body against the floor, as the authors' `collide_include`",
+        "bodies: the capsules, joint frames and limits of Brax 0.14's asset, which Brax's authors converted "
+        "from the same Brax v1 systems (Hopper's thigh and leg offsets checked against the authors' config); "
+        "each body's centre of mass is put at its body frame, as Brax v1 had it at the body's origin",
     ]
-    if name in ("hopper", "walker2d"):
-        common.append("initial torso height 1.25 m, the asset's, where the feet rest on the floor "
-                      "(the authors' 1.19 m puts these feet 6 cm into it)")
     if name == "halfcheetah":
         common.append("no contact between the two feet (the authors' config has `bfoot`-`ffoot`; "
                       "Brax 0.14's MJCF filter is per geom type, not per pair)")
