@@ -201,21 +201,21 @@ def test_run_and_store_removes_the_checkpoint_once_the_record_is_stored(tmp_path
 
 
 def test_a_checkpoints_progress_shortens_the_runs_estimate(tmp_path, monkeypatch):
-    from dimreturn import costs, plan
+    from dimreturn import costs
 
     monkeypatch.setenv(checkpoint.ROOT_ENV, str(tmp_path / "checkpoints"))
     whole = costs.Estimate(compile_s=10.0, run_s=100.0, source="measured")
     monkeypatch.setattr(costs, "estimate", lambda config: whole)
-    assert checkpoint.progress(SAC) == 0.0 and plan.default_estimate(SAC) == whole  # no checkpoint
+    assert checkpoint.progress(SAC) == 0.0 and costs.default_estimate(SAC) == whole  # no checkpoint
     done = SAC.num_evals // 2
     history = [{"step": np.array([i, i])} for i in range(done)]
     Checkpoint.of(SAC).save(_state(rows=1), history, 1.0, 1.0, 1)
     assert checkpoint.progress(SAC) == done / SAC.num_evals
-    left = plan.default_estimate(SAC)
+    left = costs.default_estimate(SAC)
     assert left.compile_s == 10.0 and left.run_s == pytest.approx(100.0 * (1 - done / SAC.num_evals))
     # a checkpoint this code would not resume (another code's fingerprint) counts for nothing
     Checkpoint(checkpoint.directory(SAC), {"key": SAC.key, "source": "old"}).save(_state(rows=1), history, 1.0, 1.0, 1)
-    assert checkpoint.progress(SAC) == 0.0 and plan.default_estimate(SAC) == whole
+    assert checkpoint.progress(SAC) == 0.0 and costs.default_estimate(SAC) == whole
 
 
 def test_the_code_fingerprint_covers_training_and_not_the_analysis(tmp_path, monkeypatch, request):

@@ -17,7 +17,8 @@ from dimreturn.costs import Estimate
 from dimreturn.grids import GRIDS
 from dimreturn.plan import plan_deadline
 from dimreturn.store import Store
-from dimreturn.sweep import describe, sweep
+from dimreturn.config import describe
+from dimreturn.sweep import sweep
 
 from sweep_fakes import FakeRun, fake_result, hours_estimate
 from test_sweep import cli

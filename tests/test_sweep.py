@@ -24,7 +24,8 @@ from dimreturn import sweep as sweep_module
 from dimreturn.cli import main as dimreturn_main
 from dimreturn.grids import GRIDS
 from dimreturn.store import CorruptRecordWarning, Store
-from dimreturn.sweep import ClusterOptions, describe, sweep
+from dimreturn.config import describe
+from dimreturn.sweep import ClusterOptions, sweep
 
 from sweep_fakes import FakeRun, markers
 

@@ -1,7 +1,6 @@
 """``dimreturn`` command line: ``run`` one config, ``sweep`` a named grid, ``book`` the whole book.
 
-The one entry point: ``python -m dimreturn.sweep ARGS`` is ``dimreturn sweep ARGS`` and
-``python -m dimreturn.book ARGS`` (``make book``) is ``dimreturn book ARGS``. ``sweep`` and
+The one entry point: ``python -m dimreturn.book ARGS`` (``make book``) is ``dimreturn book ARGS``. ``sweep`` and
 ``book`` share their options for the results store, the executor and the plan
 (:func:`add_pool_options`).
 
@@ -14,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 import time
 from pathlib import Path
@@ -21,6 +21,32 @@ from typing import Any, Callable, Sequence
 
 from dimreturn.config import AGENTS, BUDGET_NAMES, ENVS, EXPANSIONS, MODELS
 
+
+
+def parse_hours(text: str) -> float:
+    """The value of an ``--hours`` option: a finite number of hours > 0 (argparse type)."""
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number of hours > 0, got {text!r}")
+    return value
+
+
+def parse_jobs(text: str) -> int:
+    """The value of a ``--jobs`` option: an integer >= 1 (argparse type)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
 
 def _nonneg_int(name: str):
     def parse(text: str) -> int:
@@ -66,7 +92,6 @@ def add_pool_options(p: argparse.ArgumentParser, jobs_default: int, jobs_help: s
     """What ``sweep`` and ``book`` share: ``--budget``, ``--results``, ``--executor`` (the one
     list, :data:`dimreturn.sweep.EXECUTORS`), ``--jobs``, ``--hours``, ``--dry-run`` and the
     hidden ``--run-fn``/``--estimate-fn``."""
-    from dimreturn.plan import parse_hours, parse_jobs
     from dimreturn.sweep import EXECUTORS
 
     add_budget_option(p)
@@ -101,7 +126,7 @@ MODEL_BASED = ("critic", "actor")
 def baseline_run(*configs) -> str:
     """What an expansion asked for at H = 0 trains, in words: the baseline, which every method
     shares (:class:`~dimreturn.config.Config` stores H = 0 as the plain agent, so one record)."""
-    from dimreturn.sweep import describe
+    from dimreturn.config import describe
 
     agents = sorted({c.agent.upper() for c in configs})
     runs = "; ".join(describe(c) for c in configs)

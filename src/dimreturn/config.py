@@ -503,3 +503,15 @@ class Config:
             base["gamma"] = None
         base.update(changes)
         return Config(**base)
+
+
+def describe(config: Config) -> str:
+    """A run's name in a summary line: method, env, horizon, what differs from the preset, key."""
+    words = [config.method, config.env, f"H={config.horizon}"]
+    if config.particles > 1:
+        words.append(f"particles={config.particles}")
+    if config.gamma != config.preset.gamma:
+        words.append(f"gamma={config.gamma}")
+    if config.target_analysis is not None:
+        words.append("+target-analysis")
+    return " ".join(words) + f" [{config.key}]"

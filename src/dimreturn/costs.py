@@ -47,7 +47,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-from dimreturn.config import BUDGET_NAMES, Config
+from dimreturn.config import BUDGET_NAMES, Config, describe
 
 #: Env steps of a timed segment at most (an InvertedPendulum quick interval is ~190 steps, a
 #: MinAtar one ~10,000 frames).
@@ -312,9 +312,20 @@ def probe_set(configs: Sequence[Config]) -> list[Config]:
                                                      c.env, c.method))
 
 
-def _name(c: Config) -> str:
-    from dimreturn.sweep import describe
+def default_estimate(config: Config) -> Estimate | None:
+    """:func:`estimate` with the committed cost table,
+    less the part of the run its checkpoint already holds (:func:`dimreturn.checkpoint.progress`:
+    a resumed run trains only its remaining intervals; its compile is counted whole)."""
+    import dataclasses
 
+    from dimreturn import checkpoint
+
+    whole = estimate(config)
+    done = checkpoint.progress(config) if whole is not None else 0.0
+    return whole if not done else dataclasses.replace(whole, run_s=whole.run_s * (1.0 - done))
+
+
+def _name(c: Config) -> str:
     return describe(c)
 
 

@@ -1,10 +1,10 @@
 """Planning runs with their estimated costs: what the missing runs take on ``jobs`` parallel
 slots, and which of them fit a deadline.
 
-Estimates come from :func:`dimreturn.costs.estimate` (runs measured on this machine), less what
-a run's checkpoint already holds (:func:`default_estimate`). Every
-function here takes the estimator as an argument, an :data:`Estimator`, so that tests pass a
-fake cost table.
+Estimates come from the cost model (:func:`dimreturn.costs.default_estimate`: runs measured on
+this machine, less what a run's checkpoint already holds). Every function here takes the
+estimator as an argument, an :data:`Estimator`, so that tests pass a fake cost table; this
+module imports nothing of the cost model.
 
 One scheduling rule serves the dry runs, the progress bar and the executors, :class:`Queue`:
 runs are taken longest first, and a slot free at time ``t`` takes the longest remaining run
@@ -24,28 +24,19 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, Mapping, Optional, Sequence
+from typing import Callable, Mapping, Optional, Protocol, Sequence
 
 from dimreturn.config import Config
 
-if TYPE_CHECKING:
-    from dimreturn.costs import Estimate
+
+class Estimate(Protocol):
+    """What planning reads of a cost estimate (:class:`dimreturn.costs.Estimate` is one)."""
+
+    total_s: float
+
 
 #: ``estimate(config) -> Estimate | None``; None: no measurement covers the config.
-Estimator = Callable[[Config], Optional["Estimate"]]
-
-
-def default_estimate(config: Config) -> Estimate | None:
-    """:func:`dimreturn.costs.estimate` with the committed cost table, imported when first called,
-    less the part of the run its checkpoint already holds (:func:`dimreturn.checkpoint.progress`:
-    a resumed run trains only its remaining intervals; its compile is counted whole)."""
-    import dataclasses
-
-    from dimreturn import checkpoint, costs
-
-    whole = costs.estimate(config)
-    done = checkpoint.progress(config) if whole is not None else 0.0
-    return whole if not done else dataclasses.replace(whole, run_s=whole.run_s * (1.0 - done))
+Estimator = Callable[[Config], Optional[Estimate]]
 
 
 def seconds_of(configs: Sequence[Config], estimate: Estimator) -> dict[str, float | None]:
@@ -191,29 +182,3 @@ def hours(seconds: float, unit: str = "h") -> str:
     """'12.5 h', '0.04 h': hours, with two decimals below a tenth of an hour."""
     h = seconds / 3600
     return f"{h:.1f} {unit}" if h >= 0.1 or h == 0 else f"{h:.2f} {unit}"
-
-
-def parse_hours(text: str) -> float:
-    """The value of an ``--hours`` option: a finite number of hours > 0 (argparse type)."""
-    import argparse
-
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a number of hours > 0, got {text!r}")
-    return value
-
-
-def parse_jobs(text: str) -> int:
-    """The value of a ``--jobs`` option: an integer >= 1 (argparse type)."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value

@@ -53,9 +53,10 @@ from tqdm.auto import tqdm
 
 from dimreturn import provenance
 from dimreturn.compile_cache import enable_compilation_cache
-from dimreturn.config import Config
+from dimreturn.config import Config, describe
 from dimreturn.grids import Grid, get_grid
-from dimreturn.plan import Estimator, Plan, Queue, default_estimate, hours, plan_deadline
+from dimreturn.costs import default_estimate
+from dimreturn.plan import Estimator, Plan, Queue, hours, plan_deadline
 from dimreturn.records import RunResult
 from dimreturn.store import Quarantined, Store
 
@@ -69,18 +70,6 @@ def train_run(config: Config, progress: bool = True) -> RunResult:
     from dimreturn.train import run
 
     return run(config, progress=progress)
-
-
-def describe(config: Config) -> str:
-    """A run's name in a summary line: method, env, horizon, what differs from the preset, key."""
-    words = [config.method, config.env, f"H={config.horizon}"]
-    if config.particles > 1:
-        words.append(f"particles={config.particles}")
-    if config.gamma != config.preset.gamma:
-        words.append(f"gamma={config.gamma}")
-    if config.target_analysis is not None:
-        words.append("+target-analysis")
-    return " ".join(words) + f" [{config.key}]"
 
 
 @dataclass
@@ -571,8 +560,3 @@ def dry_run(grid: str | Grid, budget: str, results: str | Path, *, jobs: int = 1
     lines.append(f"{grid.name} at {budget}: {plan.summary(runs, runs - len(missing))}")
     return "\n".join(lines)
 
-
-if __name__ == "__main__":  # python -m dimreturn.sweep ARGS: dimreturn sweep ARGS
-    from dimreturn.cli import main
-
-    sys.exit(main(["sweep", *sys.argv[1:]]))

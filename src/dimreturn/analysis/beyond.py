@@ -40,6 +40,7 @@ import pandas as pd
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
+from dimreturn.analysis.labels import method_label
 
 #: Comparisons of :func:`improvement_table`: against H = 0 and against the previous H of the grid.
 COMPARISONS = ("over H=0", "over previous H")
@@ -147,8 +148,6 @@ def improvement_table(table: pd.DataFrame, methods: Sequence[str] | None = None,
                                       "n_envs", "n_seeds"])
     if not formatted:
         return out
-    from dimreturn.analysis.figures import method_label
-
     text = out.assign(method=out["method"].map(method_label),
                       value=[f"{r.estimate:.2f} ({r.lo:.2f}–{r.hi:.2f})" for r in out.itertuples()])
     wide = text.pivot_table(index=["method", "comparison"], columns="horizon", values="value", aggfunc="first",

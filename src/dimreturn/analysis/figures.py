@@ -26,9 +26,9 @@ from matplotlib.lines import Line2D
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond
+from dimreturn.analysis.labels import ENV_ORDER, env_label, method_label  # noqa: F401  (re-exported)
 from dimreturn.config import ENV_LABELS, PAPER_HORIZONS
 
-ENV_ORDER = tuple(ENV_LABELS)
 #: Okabe-Ito, the colour-blind-safe qualitative palette, for series that are not horizons.
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#F0E442", "#000000")
 BASELINE_COLOR = "#000000"
@@ -43,24 +43,6 @@ _STYLE = {
 
 
 # ----- labels and colours ---------------------------------------------------------------------
-def env_label(env: str) -> str:
-    return ENV_LABELS.get(env, env.replace("_", " ").title())
-
-
-def method_label(method: str, agent: bool = True) -> str:
-    """'sac-ce-oracle' -> 'SAC-CE (oracle)'; 'sac-ae-ensemble' -> 'SAC-AE (NN)'; 'sac' -> 'SAC'.
-    With ``agent=False`` the agent prefix is dropped ('CE (oracle)')."""
-    parts = method.split("-")
-    name = {"ce": "CE", "ae": "AE", "retrace": "Retrace"}
-    out = parts[0].upper()
-    if len(parts) > 1:
-        core = name.get(parts[1], parts[1])
-        out = f"{out}-{core}" if agent else core
-    if len(parts) > 2:
-        out += " (" + {"oracle": "oracle", "ensemble": "NN"}.get(parts[2], parts[2]) + ")"
-    return out
-
-
 def horizon_palette(horizons: Sequence[int]) -> dict[int, tuple]:
     """H -> colour: black for H = 0, plasma (deep blue, purple, red, orange: one lightness ramp,
     colour-blind safe) for H > 0, by rank of H among the paper's horizons and those given, so

@@ -31,7 +31,7 @@ import pandas as pd
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
-from dimreturn.analysis.figures import env_label, method_label
+from dimreturn.analysis.labels import env_label, method_label
 
 HOLDS, FAILS, UNSETTLED, UNMEASURED = "holds", "does not hold", "not settled", "not measured"
 VERDICTS = (HOLDS, FAILS, UNSETTLED, UNMEASURED)

@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from dimreturn.analysis.figures import env_label, method_label
+from dimreturn.analysis.labels import env_label, method_label
 
 
 def num(x: float, digits: int = 3) -> str:

@@ -15,6 +15,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from dimreturn.analysis.labels import method_label
 from dimreturn.config import CONTINUOUS_ENVS, ENV_LABELS, ENV_PRESETS, TIME_TABLE_METHODS, Config
 
 #: The paper's env groups of tab:computation_times (Hopper and Walker2d share a row group).
@@ -167,8 +168,6 @@ def computation_time_table(records: pd.DataFrame, *, include_compile: bool = Fal
     index = (["device"] if multi_device else []) + ["group", "method"]
     table = r.pivot_table(index=index, columns="horizon", values="seconds", aggfunc="mean")
     order = {g: i for i, g in enumerate(dict.fromkeys(groups.values()))}
-    from dimreturn.analysis.figures import method_label  # labels shared with the figures
-
     method_rank = {m: i for i, m in enumerate(TIME_TABLE_METHODS)}
 
     def sort_key(idx):

@@ -66,9 +66,10 @@ def outlook(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, 
     estimate and those left out for the deadline are named. ``estimate``: the cost table
     (default :func:`dimreturn.costs.estimate`). ``read_only`` (``--dry-run``): an invalid record
     is reported and counted missing but not moved aside (:class:`~dimreturn.store.Store`)."""
-    from dimreturn.plan import default_estimate, hours, plan_deadline
+    from dimreturn.costs import default_estimate
+    from dimreturn.plan import hours, plan_deadline
     from dimreturn.store import Store
-    from dimreturn.sweep import describe
+    from dimreturn.config import describe
 
     store, estimate = Store(results, read_only=read_only), estimate or default_estimate
     now = time.time() if now is None else now

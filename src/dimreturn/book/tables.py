@@ -117,7 +117,7 @@ def cut_table(budget: str):
 
     from dimreturn import costs
     from dimreturn.grids import cut_cells
-    from dimreturn.sweep import describe
+    from dimreturn.config import describe
 
     cut, rows = cut_cells(budget), []
     for name, configs in cut.items():
