@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from dimreturn.config import Config
-from dimreturn.store import _fsync_dir, _write
+from dimreturn.files import fsync_dir, write_synced
 
 #: Environment variable naming the checkpoint root; "off" turns checkpointing off.
 ROOT_ENV = "DIMRETURN_CHECKPOINTS"
@@ -232,11 +232,11 @@ class Checkpoint:
         tmp = self.where / f".{FILE}.{os.getpid()}.tmp"
         try:
             self.where.mkdir(parents=True, exist_ok=True)
-            _write(tmp, lambda f: np.savez(f, **arrays))
+            write_synced(tmp, lambda f: np.savez(f, **arrays))
             if os.environ.get(PAUSE_ENV):
                 time.sleep(float(os.environ[PAUSE_ENV]))
             os.replace(tmp, self.path)
-            _fsync_dir(self.where)
+            fsync_dir(self.where)
         except OSError as error:  # a full or failing disk: the run goes on, resumable from the last checkpoint
             with contextlib.suppress(OSError):
                 tmp.unlink()

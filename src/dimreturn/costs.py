@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 from dimreturn.config import BUDGET_NAMES, Config, describe
+from dimreturn.files import write_atomic
 
 #: Env steps of a timed segment at most (an InvertedPendulum quick interval is ~190 steps, a
 #: MinAtar one ~10,000 frames).
@@ -200,13 +201,9 @@ class CostTable:
 
     def save(self, path: str | os.PathLike | None = None) -> Path:
         path = Path(path) if path else default_table_path()
-        path.parent.mkdir(parents=True, exist_ok=True)
         probes = sorted(self.probes.values(), key=lambda p: (kind(p.cfg)[:3], p.cfg.horizon, p.cfg.particles))
         text = json.dumps(dict(probes=[asdict(p) for p in probes]), indent=1, sort_keys=True) + "\n"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
-        return path
+        return write_atomic(path, text.encode())
 
     def add(self, probe: Probe) -> None:
         self.probes[probe.key] = probe

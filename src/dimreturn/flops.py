@@ -76,6 +76,7 @@ import pandas as pd
 from jax.extend import core as jcore
 
 from dimreturn.config import Config
+from dimreturn.files import write_atomic
 
 # ----- primitive tables -------------------------------------------------------------------------
 TRANSCENDENTAL = frozenset({
@@ -513,14 +514,10 @@ class FlopTable:
 
     def save(self, path: str | os.PathLike | None = None) -> Path:
         path = Path(path) if path else default_table_path()
-        path.parent.mkdir(parents=True, exist_ok=True)
         counts = [{k: v for k, v in asdict(c).items() if k != "trace_s"} for c in
                   sorted(self.counts.values(), key=lambda c: c.key)]
         text = json.dumps(dict(packages=self.packages, counts=counts), indent=1, sort_keys=True) + "\n"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
-        return path
+        return write_atomic(path, text.encode())
 
     @property
     def current(self) -> bool:

@@ -54,11 +54,6 @@ class TwinQ(nn.Module):
         return jnp.stack(qs, axis=-1)
 
 
-def tanh_gaussian(mean: jax.Array, std: jax.Array) -> distrax.Distribution:
-    """The squashed policy distribution over actions in (-1, 1)."""
-    return distrax.Transformed(distrax.MultivariateNormalDiag(mean, std), distrax.Block(distrax.Tanh(), 1))
-
-
 def tanh_log_prob(mean: jax.Array, std: jax.Array, raw_action: jax.Array) -> jax.Array:
     """``log pi(tanh(u))`` from the pre-tanh sample ``u``.
 

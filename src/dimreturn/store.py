@@ -44,6 +44,7 @@ import numpy as np
 import pandas as pd
 
 from dimreturn.config import SCHEMA_VERSION, Config
+from dimreturn.files import fsync_dir, write_synced
 from dimreturn.records import RunResult, SeedFate
 
 CONFIG_FILE, METRICS_FILE, PROVENANCE_FILE, EXTRAS_FILE = (
@@ -80,22 +81,6 @@ class Loaded(NamedTuple):
 
 def _stamp() -> str:
     return time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + f"-{os.getpid()}-{time.monotonic_ns() % 10**9:09d}"
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write(path: Path, write) -> None:
-    """Write a file through ``write(fileobj)`` and fsync it."""
-    with open(path, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def _json_bytes(obj: Any) -> bytes:
@@ -291,18 +276,18 @@ class Store:
         staging.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f"{key}-", dir=staging))
         try:
-            _write(tmp / CONFIG_FILE, lambda f: f.write(_json_bytes(config.to_dict())))
-            _write(tmp / METRICS_FILE, lambda f: result.metrics.to_parquet(f, index=False))
+            write_synced(tmp / CONFIG_FILE, lambda f: f.write(_json_bytes(config.to_dict())))
+            write_synced(tmp / METRICS_FILE, lambda f: result.metrics.to_parquet(f, index=False))
             if extras:
-                _write(tmp / EXTRAS_FILE, lambda f: np.savez(f, **extras))
-            _write(tmp / PROVENANCE_FILE, lambda f: f.write(_json_bytes(prov)))
+                write_synced(tmp / EXTRAS_FILE, lambda f: np.savez(f, **extras))
+            write_synced(tmp / PROVENANCE_FILE, lambda f: f.write(_json_bytes(prov)))
             os.chmod(tmp, 0o755)
-            _fsync_dir(tmp)
+            fsync_dir(tmp)
             final = self.root / key
             for _ in range(3):
                 try:
                     os.rename(tmp, final)
-                    _fsync_dir(self.root)
+                    fsync_dir(self.root)
                     return final
                 except OSError as e:
                     if e.errno not in (errno.EEXIST, errno.ENOTEMPTY):
@@ -329,7 +314,7 @@ class Store:
         tmp = folder / f".{log.name}.tmp"
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            _write(tmp, lambda f: f.write(body.encode()))
+            write_synced(tmp, lambda f: f.write(body.encode()))
             os.rename(tmp, log)
         except OSError:
             return None

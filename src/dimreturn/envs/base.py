@@ -97,8 +97,6 @@ def tree_where(cond: jax.Array, x: Any, y: Any) -> Any:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(cond, a, b), x, y)
 
 
-EnvFactory = Callable[..., Env]
-
 
 class SnapshotLayout:
     """Which leaves of a simulator state a snapshot keeps, and how to refill the others.

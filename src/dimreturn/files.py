@@ -1,0 +1,39 @@
+"""Writing files so that a reader never sees half of one, and a crash loses at most the file
+being written: the one way records, checkpoints and the measured tables reach the disk."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable, IO
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename inside ``path`` durable."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_synced(path: Path, write: Callable[[IO[bytes]], object]) -> None:
+    """Write a file through ``write(fileobj)`` and fsync it."""
+    with open(path, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Replace ``path`` with ``data`` at once: written and synced beside it, then renamed over it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write_synced(tmp, lambda f: f.write(data))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    fsync_dir(path.parent)
+    return path
