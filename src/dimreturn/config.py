@@ -223,6 +223,44 @@ class TargetAnalysis:
 
 
 @dataclass(frozen=True)
+class Probes:
+    """Probes of the paper's Q4 and Q5 causes at every log interval of a run that trains no
+    model (H = 0 or Retrace), for every horizon of ``horizons`` and model of ``models``:
+
+    * the actor-expansion gradient's standard deviation (``sec:gradient_analysis``: over all
+      policy parameters, of the gradient of the batch-averaged ``eq:h_step_actor_loss`` of
+      ``batch_size`` replayed states, as the runs log ``actor_grad_std``), averaged over
+      ``gradient_batches`` minibatches;
+    * the critic-expansion target's (``eq:h_step_critic_loss``) variance over ``particles`` and
+      its bias against ``particles`` Monte Carlo returns of ``mc_horizon`` steps, averaged over
+      ``samples`` replayed ``(s, a)`` (``sec:target_analysis``).
+
+    The oracle is the simulator restarted from replayed snapshots; the ensemble
+    (:class:`EnsembleHyper`, as a CE (NN) run of the config has it) is fitted on the replay at
+    every checkpoint for ``fit_steps`` gradient steps, from where it stood at the previous one.
+    """
+
+    samples: int = 10_000
+    particles: int = 100
+    mc_horizon: int = 300
+    horizons: tuple[int, ...] = PAPER_HORIZONS
+    models: tuple[str, ...] = MODELS
+    gradient_batches: int = 10
+    fit_steps: int = 2_000
+    chunk: int = 1_000  # samples of the target probe rolled out at once (memory bound)
+
+    @classmethod
+    def for_budget(cls, budget: str) -> "Probes":
+        if budget == "smoke":
+            return cls(samples=4, particles=4, mc_horizon=8, horizons=(0, 1, 3), gradient_batches=1, fit_steps=4,
+                       chunk=4)
+        if budget == "quick":
+            return cls(samples=64, particles=16, mc_horizon=100, horizons=PAPER_HORIZONS, gradient_batches=4,
+                       fit_steps=500, chunk=64)
+        return cls()
+
+
+@dataclass(frozen=True)
 class BudgetSpec:
     """What a budget changes. ``None`` keeps the paper's value."""
 
@@ -313,6 +351,7 @@ class Config:
     dqn: DQNHyper | None = None
     ensemble: EnsembleHyper | None = None
     target_analysis: TargetAnalysis | None = None
+    probes: Probes | None = optional()
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
@@ -361,6 +400,8 @@ class Config:
                     _fail(f"target_analysis.{name}", getattr(ta, name), "an integer >= 1")
             if any(h < 0 or h > ta.mc_horizon for h in ta.horizons):
                 _fail("target_analysis.horizons", ta.horizons, f"integers in [0, mc_horizon = {ta.mc_horizon}]")
+        if self.probes is not None:
+            self._check_probes(discrete)
 
         # Canonical form: H = 0 is the plain agent; the model matters only for CE and AE.
         if self.horizon == 0:
@@ -413,6 +454,32 @@ class Config:
         else:
             set_("ensemble", None)
         self._check_schedule()
+
+    def _check_probes(self, discrete: bool) -> None:
+        pr = self.probes
+        if not isinstance(pr, Probes):
+            _fail("probes", pr, "None or a Probes")
+        if discrete:
+            _fail("probes", pr, "None for discrete envs (the probes measure an actor: SAC/DDPG's)")
+        if self.horizon > 0 and self.expansion in ("critic", "actor"):
+            _fail("probes", pr, "None with critic or actor expansion (the probes are of a run that trains "
+                                "no model: H = 0 or Retrace)")
+        for name in ("samples", "particles", "mc_horizon", "gradient_batches", "chunk"):
+            v = getattr(pr, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                _fail(f"probes.{name}", v, "an integer >= 1")
+        h = pr.horizons
+        # The CE target at H takes H + 1 steps; its Monte Carlo reference takes mc_horizon.
+        if (not isinstance(h, tuple) or not h or len(set(h)) != len(h)
+                or any(not isinstance(x, int) or isinstance(x, bool) or not 0 <= x < pr.mc_horizon for x in h)):
+            _fail("probes.horizons", h, f"a non-empty tuple of distinct integers in [0, mc_horizon - 1 = "
+                                        f"{pr.mc_horizon - 1}]")
+        m = pr.models
+        if not isinstance(m, tuple) or not m or len(set(m)) != len(m) or any(x not in MODELS for x in m):
+            _fail("probes.models", m, f"a non-empty tuple of distinct models among {', '.join(MODELS)}")
+        if "ensemble" in m and (not isinstance(pr.fit_steps, int) or isinstance(pr.fit_steps, bool)
+                                or pr.fit_steps < 1):
+            _fail("probes.fit_steps", pr.fit_steps, "an integer >= 1 (the ensemble's gradient steps per checkpoint)")
 
     def _check_schedule(self) -> None:
         for name in ("total_steps", "num_envs", "action_repeat", "episode_length", "min_replay",
@@ -486,7 +553,7 @@ class Config:
         if unknown:
             raise ValueError(f"config has unknown fields {sorted(unknown)}")
         for name, typ in (("continuous", ContinuousHyper), ("dqn", DQNHyper), ("ensemble", EnsembleHyper),
-                          ("target_analysis", TargetAnalysis)):
+                          ("target_analysis", TargetAnalysis), ("probes", Probes)):
             if isinstance(d.get(name), Mapping):
                 sub = dict(d[name])
                 for k, v in sub.items():
@@ -498,7 +565,8 @@ class Config:
     def replace(self, **changes: Any) -> "Config":
         """A new validated config; derived fields are recomputed unless given."""
         base = {k: getattr(self, k) for k in ("env", "agent", "expansion", "model", "horizon",
-                                              "particles", "gamma", "seeds", "budget", "target_analysis")}
+                                              "particles", "gamma", "seeds", "budget", "target_analysis",
+                                              "probes")}
         if "env" in changes or "budget" in changes:
             base["gamma"] = None
         base.update(changes)
