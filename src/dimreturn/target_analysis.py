@@ -42,13 +42,44 @@ def measure(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, replay: rb.
     return measure_batch(agent, oracle, agent_state, norm, batch, k_roll, spec, gamma)
 
 
+def first_step(oracle: Oracle, snapshot: Any, action: jax.Array, key: jax.Array):
+    """The simulator restored at ``s`` takes the replayed ``a``: ``(state, obs, r_0, d_0)`` of ``s_1``."""
+    state = oracle.start(snapshot, None, key)
+    return oracle.step(None, state, action, key)
+
+
+def monte_carlo(oracle: Oracle, policy: Any, snapshot: Any, action: jax.Array, key: jax.Array, mc_horizon: int,
+                gamma: float) -> jax.Array:
+    """One particle of ``Q^inf(s, a)``: ``sum_{t < T} gamma^t (r_t - alpha log pi_t)``, ``a_0 = a``
+    replayed, then ``policy`` through the simulator, ``T = mc_horizon``, no bootstrap."""
+    k_start, k_ro = jax.random.split(key)
+    s1, obs1, r0, d0 = first_step(oracle, snapshot, action, k_start)
+    ro = rollout(oracle, None, s1, obs1, policy, mc_horizon - 1, k_ro, done=d0)
+    return expansion_target(r0, d0, ro.rewards, ro.terminated, jnp.zeros(()), gamma, rollout_entropies=ro.entropies)
+
+
+def mean_over_samples(per_sample: Any, batch: dict, key: jax.Array, chunk: int) -> Any:
+    """``per_sample(obs, snapshot, action, key)`` of every pair of ``batch`` (``[N, ...]``),
+    ``chunk`` pairs at once (a ``lax.map`` over chunks bounds the memory), each output averaged
+    over the ``N`` pairs."""
+    n = batch["obs"].shape[0]
+    chunk = min(chunk, n)
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:pad]]) if pad else x,
+                                    {"obs": batch["obs"], "snapshot": batch["snapshot"], "action": batch["action"]})
+    keys = jax.random.split(key, n_chunks * chunk)
+    chunks = jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]),
+                                    (padded["obs"], padded["snapshot"], padded["action"], keys))
+    out = jax.lax.map(lambda c: jax.vmap(per_sample)(*c), chunks)
+    return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n].mean(0), out)
+
+
 def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch: dict, key: jax.Array,
                   spec: TargetAnalysis, gamma: float) -> dict[str, jax.Array]:
     """:func:`measure` on given pairs: ``batch`` has ``obs``, ``action``, ``snapshot`` ``[N, ...]``."""
     params = agent_state.params
     max_h = max(spec.horizons)
-    k_roll = key
-    n = batch["obs"].shape[0]
 
     def policy(obs, k):
         a, ent = agent.target_action(params, norm(obs), k) if agent.sac else (
@@ -58,16 +89,10 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
     def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
         return agent.value(params, params.target_critic, norm, obs, k)
 
-    def first_step(snapshot, action, k):
-        """The replayed action from the restored s, then the policy (state, obs, r_0, d_0)."""
-        state = oracle.start(snapshot, None, k)
-        nxt, obs, r0, d0 = oracle.step(None, state, action, k)
-        return nxt, obs, r0, d0
-
     def targets(snapshot, action, k):
         """Q^H(s, a) for every H in spec.horizons, one particle."""
         k_start, k_ro, k_v = jax.random.split(k, 3)
-        s1, obs1, r0, d0 = first_step(snapshot, action, k_start)
+        s1, obs1, r0, d0 = first_step(oracle, snapshot, action, k_start)
         ro = rollout(oracle, None, s1, obs1, policy, max_h - 1, k_ro, done=d0) if max_h > 1 else None
         out = []
         for h in spec.horizons:
@@ -82,35 +107,18 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
                                         rollout_entropies=steps[2]))
         return jnp.stack(out)
 
-    def monte_carlo(snapshot, action, k):
-        """sum_{t < T} gamma^t (r_t - alpha log pi_t), a_0 = the replayed action, T = mc_horizon."""
-        k_start, k_ro = jax.random.split(k)
-        s1, obs1, r0, d0 = first_step(snapshot, action, k_start)
-        ro = rollout(oracle, None, s1, obs1, policy, spec.mc_horizon - 1, k_ro, done=d0)
-        return expansion_target(r0, d0, ro.rewards, ro.terminated, jnp.zeros(()), gamma,
-                                rollout_entropies=ro.entropies)
-
     def per_sample(obs, snapshot, action, k):
         k_t, k_mc = jax.random.split(k)
         keys_t = jax.random.split(k_t, spec.particles)
         q_h = jax.vmap(lambda kk: targets(snapshot, action, kk))(keys_t)  # [P, len(horizons)]
         q0 = agent.critic_net.apply(params.target_critic, norm(obs), action).min(-1)
         q_h = jnp.where(jnp.asarray(spec.horizons) == 0, q0, q_h)
-        q_mc = jax.vmap(lambda kk: monte_carlo(snapshot, action, kk))(jax.random.split(k_mc, spec.particles))
+        q_mc = jax.vmap(lambda kk: monte_carlo(oracle, policy, snapshot, action, kk, spec.mc_horizon, gamma))(
+            jax.random.split(k_mc, spec.particles))
         w = jax.vmap(lambda col: wasserstein_1(col, q_mc), in_axes=1)(q_h)
         return w, q_h.mean(0), q_h.var(0), q_mc.mean(), q_mc.var()
 
-    chunk = min(spec.chunk, n)
-    n_chunks = -(-n // chunk)
-    pad = n_chunks * chunk - n
-    padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:pad]]) if pad else x,
-                                    {"obs": batch["obs"], "snapshot": batch["snapshot"], "action": batch["action"]})
-    keys = jax.random.split(k_roll, n_chunks * chunk)
-    chunks = jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]),
-                                    (padded["obs"], padded["snapshot"], padded["action"], keys))
-    out = jax.lax.map(lambda c: jax.vmap(per_sample)(*c), chunks)
-    w, mean, var, mc_mean, mc_var = jax.tree_util.tree_map(
-        lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n].mean(0), out)
+    w, mean, var, mc_mean, mc_var = mean_over_samples(per_sample, batch, key, spec.chunk)
     metrics = {"mc_return_mean": mc_mean, "mc_return_var": mc_var}
     for i, h in enumerate(spec.horizons):
         metrics[f"wasserstein_h{h}"] = w[i]
