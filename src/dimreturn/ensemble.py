@@ -342,7 +342,18 @@ class Ensemble:
           snapshots.
         """
         k_one, k_train, k_starts, k_roll = jax.random.split(key, 4)
-        batch, any_held = self._sample_held_out(replay, k_one, int(self.eval_transitions))
+        out = self.one_step_metrics(params, replay, k_one, k_train)
+        windows, valid = self.held_out_starts(replay, k_starts, int(self.eval_starts), max(self.horizons))
+        first = jax.tree_util.tree_map(lambda x: x[:, 0], windows)
+        errors = open_loop_error(self, params, self.env, norm, first["snapshot"], first["obs"],
+                                 windows["action"], self.horizons, k_roll, valid)
+        out.update({f"compounding_error_h{h}": e for h, e in errors.items()})
+        return out
+
+    def one_step_metrics(self, params: EnsembleParams, replay: rb.Replay, k_held_out: jax.Array,
+                         k_train: jax.Array) -> dict:
+        """``model_nll``, ``model_mse`` and ``model_loss`` of :meth:`metrics` (no snapshot needed)."""
+        batch, any_held = self._sample_held_out(replay, k_held_out, int(self.eval_transitions))
         mean, logvar = self.predict(params, batch["obs"], batch["action"])  # [B, M, D]
         mean, logvar = jnp.swapaxes(mean, 0, 1), jnp.swapaxes(logvar, 0, 1)  # [M, B, D]
         shift, scale = self.scaling(params)
@@ -350,15 +361,9 @@ class Ensemble:
         nll = mixture_nll(mean, logvar, (y_raw - shift) / scale).mean() + jnp.sum(jnp.log(scale))
         err = (shift + scale * mean.mean(0) - y_raw) / params.targets.scale
         train = self._sample_train(replay, k_train, (self.members, self.hp.batch_size))
-        out = {"model_loss": self.loss(params.weights, params, train),
-               "model_nll": jnp.where(any_held, nll, jnp.nan),
-               "model_mse": jnp.where(any_held, jnp.mean(jnp.square(err)), jnp.nan)}
-        windows, valid = self.held_out_starts(replay, k_starts, int(self.eval_starts), max(self.horizons))
-        first = jax.tree_util.tree_map(lambda x: x[:, 0], windows)
-        errors = open_loop_error(self, params, self.env, norm, first["snapshot"], first["obs"],
-                                 windows["action"], self.horizons, k_roll, valid)
-        out.update({f"compounding_error_h{h}": e for h, e in errors.items()})
-        return out
+        return {"model_loss": self.loss(params.weights, params, train),
+                "model_nll": jnp.where(any_held, nll, jnp.nan),
+                "model_mse": jnp.where(any_held, jnp.mean(jnp.square(err)), jnp.nan)}
 
 
 def open_loop_error(model: Any, params: Any, env: Env, norm: Normalizer, snapshots: Any, obs0: jax.Array,
