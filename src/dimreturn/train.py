@@ -56,6 +56,7 @@ class RunnerState:
     step: jax.Array  # int32 transitions collected
     reason: jax.Array  # int32, 0 while alive
     terminated_at: jax.Array  # int32 step of the first non-finite update, -1 while alive
+    probe: Any = None  # the probes' state (dimreturn.probes.ProbeState), None without probes
 
 
 def make_agent(config: Config, env: Env, model: DynamicsModel) -> Agent:
@@ -79,6 +80,11 @@ class Train:
         self.model: DynamicsModel = models.make(config, self.env, self.schedule)
         self.agent = make_agent(config, self.env, self.model)
         self.capacity = max(1, config.max_replay // config.num_envs)
+        self.probes = None
+        if config.probes is not None:
+            from dimreturn.probes import CheckpointProbes
+
+            self.probes = CheckpointProbes(config, self.env, self.schedule)
 
     @property
     def agent(self) -> Agent:
@@ -96,7 +102,8 @@ class Train:
     def replay_fields(self) -> dict[str, bool]:
         """The snapshots a replay row keeps (:data:`~dimreturn.contracts.SNAPSHOT_FIELDS`): those
         that the agent's targets or the model's metrics ask for, and the snapshot of ``s`` that
-        the Q3 analysis restarts the simulator from."""
+        the Q3 analysis restarts the simulator from (the probes keep theirs apart:
+        :class:`dimreturn.probes.ProbeState`)."""
         q3 = self.config.target_analysis is not None
         return {name: bool(self.agent.replay_fields.get(name, False) or self.model.replay_fields.get(name, False)
                            or (q3 and name == "snapshot")) for name in SNAPSHOT_FIELDS}
@@ -146,9 +153,13 @@ class Train:
         return rs, row, finished.sum(), done.sum()
 
     def init(self, key: jax.Array) -> RunnerState:
+        seed_key = key
         k_agent, k_env, k_row, key = jax.random.split(key, 4)
         n = self.config.num_envs
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, n))
+        # The probes fold their own stream out of the seed's key: the loop's keys stay as they are.
+        probe = None if self.probes is None else self.probes.init(
+            seed_key, jax.vmap(self.env.snapshot)(env_state), self.capacity, self.env.obs_shape, self.env.action_size)
         agent = self.agent.init(k_agent, self.env.obs_shape)
         # The model's key is the third of a three-way split of the agent's: where the continuous
         # agents drew it while the model's parameters were part of their state (every record's
@@ -159,7 +170,7 @@ class Train:
             agent=agent, model=model, model_opt=model_opt, norm=Normalizer.create(self.env.obs_shape),
             replay=self.empty_replay(env_state, k_row, self.capacity), env_state=env_state,
             ep_return=jnp.zeros(n), key=key, step=jnp.int32(0),
-            reason=jnp.int32(0), terminated_at=jnp.int32(-1))
+            reason=jnp.int32(0), terminated_at=jnp.int32(-1), probe=probe)
 
     def warmup(self, rs: RunnerState) -> RunnerState:
         """``min_replay`` transitions with the uniform policy; the learned model pre-trains on them."""
@@ -168,15 +179,27 @@ class Train:
         def body(rs, _):
             key, k_act, k_reset = jax.random.split(rs.key, 3)
             action, extras = jax.vmap(self.agent.random_act)(jax.random.split(k_act, n))
+            probed = self._probed_snapshot(rs)
             rs, _, _, _ = self.env_step(rs.replace(key=key), action, extras, k_reset)
-            return rs, None
+            return rs, probed
 
-        rs, _ = jax.lax.scan(body, rs, None, length=self.schedule.warmup_steps)
+        probe, rs = rs.probe, rs.replace(probe=None)
+        rs, probed = jax.lax.scan(body, rs, None, length=self.schedule.warmup_steps)
+        rs = rs.replace(probe=self._record_probed(probe, probed))
         if self._draws_model_keys:
             key, k = jax.random.split(rs.key)
             model, model_opt = self.model.pretrain(rs.model, rs.model_opt, rs.norm, rs.replay, k)
             rs = rs.replace(model=model, model_opt=model_opt, key=key)
         return rs
+
+    def _probed_snapshot(self, rs: RunnerState) -> Any:
+        """The snapshots of the envs ``[num_envs]`` before a collection step, for the probes
+        (None without): a scan's output, never its carry (see :mod:`dimreturn.probes`)."""
+        return None if self.probes is None else jax.vmap(self.env.snapshot)(rs.env_state)
+
+    def _record_probed(self, probe: Any, snapshots: Any) -> Any:
+        """The probes' state with a scan's :meth:`_probed_snapshot` outputs ``[steps, ...]`` kept."""
+        return None if self.probes is None else self.probes.record(probe, snapshots)
 
     @property
     def _draws_model_keys(self) -> bool:
@@ -260,6 +283,7 @@ class Train:
             key, k_act, k_reset, k_upd = jax.random.split(rs.key, 4)
             action, extras = jax.vmap(lambda o, kk: self.agent.act(rs.agent, rs.norm, o, kk, rs.step))(
                 rs.env_state.obs, jax.random.split(k_act, n))
+            probed = self._probed_snapshot(rs)
             rs, _, finished, done = self.env_step(rs.replace(key=key), action, extras, k_reset)
             if self.model.learned:
                 k_upd, k_model = jax.random.split(k_upd)
@@ -267,11 +291,14 @@ class Train:
                 rs = rs.replace(model=model, model_opt=model_opt)
             (rs, acc, count), _ = jax.lax.scan(update_body, (rs, acc, count),
                                                jax.random.split(k_upd, sch.updates_per_step))
-            return (rs, acc, count, ret_sum + finished, ep_count + done), None
+            return (rs, acc, count, ret_sum + finished, ep_count + done), probed
 
         zero = jax.tree_util.tree_map(jnp.zeros_like, self._metric_template(rs))
+        probe, rs = rs.probe, rs.replace(probe=None)
         init = (rs, zero, jnp.zeros(()), jnp.zeros(()), jnp.zeros(()))
-        (rs, acc, count, ret_sum, ep_count), _ = jax.lax.scan(step_body, init, None, length=sch.steps_per_interval)
+        (rs, acc, count, ret_sum, ep_count), probed = jax.lax.scan(step_body, init, None,
+                                                                   length=sch.steps_per_interval)
+        rs = rs.replace(probe=self._record_probed(probe, probed))
         agent, model, model_opt = tree_where(rs.reason == 0, (rs.agent, rs.model, rs.model_opt), at_start)
         rs = rs.replace(agent=agent, model=model, model_opt=model_opt)
         metrics = jax.tree_util.tree_map(lambda a: a / jnp.maximum(count, 1.0), acc)
@@ -291,6 +318,10 @@ class Train:
             rs = rs.replace(key=key)
             metrics.update(target_analysis.measure(self.agent, Oracle(self.env), rs.agent, rs.norm, rs.replay, k,
                                                    self.config.target_analysis, self.config.gamma))
+        if self.probes is not None:  # Q4 and Q5: the expansion's targets and gradients at this checkpoint
+            probe, found = self.probes.measure(self.agent, rs.probe, rs.agent, rs.norm, rs.replay)
+            rs = rs.replace(probe=probe)
+            metrics.update(found)
         metrics["step"] = rs.step
         return rs, metrics
 
