@@ -16,7 +16,7 @@ import pytest
 from dimreturn import provenance
 import dataclasses
 
-from dimreturn.config import (ABSENT, SCHEMA_VERSION, Config, ContinuousHyper, DQNHyper, EnsembleHyper,
+from dimreturn.config import (ABSENT, SCHEMA_VERSION, Config, ContinuousHyper, DQNHyper, EnsembleHyper, Probes,
                               TargetAnalysis, optional)
 from dimreturn.grids import GRIDS
 from dimreturn.store import CorruptRecordWarning, ID_COLUMNS, Store, StoreNotWritable
@@ -74,6 +74,8 @@ FIRST_FIELDS = {
                     "batch_size updates_per_step holdout_fraction holdout_block pretrain_steps epochs_per_step "
                     "normalize_targets eval_transitions eval_starts"),
     TargetAnalysis: "samples particles mc_horizon horizons chunk",
+    # Added with the probes, before any record of them: its later fields are optional too.
+    Probes: "samples particles mc_horizon horizons models gradient_batches fit_steps chunk",
 }
 
 
