@@ -18,7 +18,7 @@ negligible part of the time.
 
 ``learn``: DQN H=0 on Breakout at the quick budget (seeds, eval envs and evaluations of
 ``BUDGETS['quick']``; ``--frames`` overrides its frame count); reports the IQM over seeds of the
-final evaluation and of the best evaluation, next to the reference range of PAPER_SPEC.md
+final evaluation and of the best evaluation, next to the reference range of MinAtar's DQN
 (Young & Tian 2019: ~10 at 5M frames).
 
 Each mode prints ``RESULT {json}`` as its last line of stdout.

@@ -104,7 +104,7 @@ def canonical(value: Any) -> Any:
 
 @dataclass(frozen=True)
 class EnvPreset:
-    """The paper's per-environment settings (tex: ``tab:hyper_parameters``, PAPER_SPEC.md)."""
+    """The paper's per-environment settings (arXiv 2412.20537, appendix, ``tab:hyper_parameters``)."""
 
     name: str
     family: str  # "brax" or "minatar"
@@ -140,7 +140,7 @@ ENV_PRESETS: dict[str, EnvPreset] = {
 
 @dataclass(frozen=True)
 class ContinuousHyper:
-    """SAC / DDPG settings shared by every env (PAPER_SPEC.md, tex ``tab:hyper_parameters``)."""
+    """SAC / DDPG settings shared by every env (arXiv 2412.20537, appendix, ``tab:hyper_parameters``)."""
 
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4

@@ -3,7 +3,7 @@
 Every return that dimreturn computes -- critic expansion, actor expansion, Retrace, and their
 DQN counterparts -- is :func:`n_step_return` or :func:`retrace_target`; every H-step critic
 target reaches the former through :func:`expansion_target`. Callers ``vmap`` them over a batch
-(and over particles). Equation labels refer to ``diminishing_return_value_expansion.tex``.
+(and over particles). Equation labels are those of the paper's LaTeX source (arXiv 2412.20537).
 
 Time indexing: step ``t`` of a series is the transition ``(s_t, a_t, r_t, s_{t+1})``;
 ``terminated[t]`` says that ``s_{t+1}`` is terminal. The reward of the terminal step counts;

@@ -14,7 +14,7 @@ Conventions (the paper leaves them open; these are ours, stated once here):
 - **IQM** is the 25 % trimmed mean (:func:`scipy.stats.trim_mean`, as
   :func:`rliable.metrics.aggregate_iqm`); with 4 seeds it is the mean of the middle two, with 2
   or 3 seeds it is the plain mean.
-- **Normalization** (PAPER_SPEC.md "Aggregation"): per env, every seed's return is divided by
+- **Normalization** (arXiv 2412.20537, Sec. 3, "Diminishing Returns on Continuous Control Tasks"): per env, every seed's return is divided by
   ``C_env = max_t IQM_seeds(R_baseline[seed, t])``, the largest IQM across seeds, over the logged
   steps, of the baseline run (default: the same agent at H = 0). So the baseline's best IQM is
   exactly 1 in every env. A non-positive ``C_env`` raises: dividing by it would flip the order

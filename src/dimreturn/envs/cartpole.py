@@ -1,4 +1,4 @@
-"""Cartpole swing-up on Brax, as the paper's authors defined it (PAPER_SPEC.md).
+"""Cartpole swing-up on Brax, as the paper's authors defined it (their public code for arXiv 2412.20537).
 
 Brax has no swing-up task. The system is ``assets/cartpole_swingup.xml``: Brax's inverted
 pendulum cart and pole on an unlimited hinge (see the XML's header for every difference).
