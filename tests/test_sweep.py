@@ -257,7 +257,7 @@ def test_an_interrupted_sweep_leaves_no_worker_running(tmp_path, signum):
         pytest.skip(f"{signum.name} is ignored here, so in the sweep too")
     env = {**os.environ, "SWEEP_FAKES_MARKERS": str(tmp_path / "m"),
            "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "dimreturn.sweep", "sac_main", "--budget", "smoke", "--horizons", "0", "1", "3",
+    cmd = [sys.executable, "-m", "dimreturn.cli", "sweep", "sac_main", "--budget", "smoke", "--horizons", "0", "1", "3",
            "--methods", *TWO_METHODS, "--jobs", "2", "--results", str(tmp_path / "r"), "--no-jax-cache",
            "--run-fn", "sweep_fakes:slow_run", "--estimate-fn", "sweep_fakes:hours_estimate"]
     sweeper = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE,
@@ -495,7 +495,7 @@ def test_cli_exit_code_1_when_a_run_failed(tmp_path, monkeypatch):
 
 
 def test_python_dash_m_entry_point(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "dimreturn.sweep", "discount", "--budget", "smoke", "--dry-run",
+    out = subprocess.run([sys.executable, "-m", "dimreturn.cli", "sweep", "discount", "--budget", "smoke", "--dry-run",
                           "--results", str(tmp_path)], capture_output=True, text=True, check=True)
     listed = out.stdout.splitlines()
     assert sum(line.startswith("missing  ") for line in listed) == len(GRIDS["discount"].configs("smoke"))

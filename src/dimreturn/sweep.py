@@ -29,7 +29,7 @@ runs up front from the simulated schedule (for SLURM with ``array_parallelism`` 
 from now: queue waits are not modelled). The progress bar counts estimated seconds, so its
 ETA means something. SIGINT or SIGTERM stops the worker processes before the sweep exits.
 
-Its command line is ``dimreturn sweep`` (:mod:`dimreturn.cli`; ``python -m dimreturn.sweep``).
+Its command line is ``dimreturn sweep`` (:mod:`dimreturn.cli`; ``python -m dimreturn.cli sweep``).
 """
 
 from __future__ import annotations
