@@ -1,13 +1,25 @@
 # dimreturn: two commands, `make book` and `make test`, each creating .venv from the lock if missing.
+# DEVICE=cuda (NVIDIA GPUs): .venv-cuda from environment-cuda.lock (the same pins plus JAX's CUDA 12
+# plugin and the CUDA libraries as wheels; the machine needs only the NVIDIA driver), JAX not forced
+# onto the CPU, and the GPU's memory allocated as needed, so that --jobs processes can share it.
 SHELL := /bin/bash
 PYTHON ?= python3
+DEVICE ?= cpu
+ifeq ($(DEVICE),cpu)
+LOCK := environment.lock
 VENV := .venv
+export JAX_PLATFORMS ?= cpu
+else ifeq ($(DEVICE),cuda)
+LOCK := environment-cuda.lock
+VENV := .venv-cuda
+export XLA_PYTHON_CLIENT_PREALLOCATE ?= false
+else
+$(error DEVICE=$(DEVICE) is not allowed; allowed: cpu (the default), cuda)
+endif
 BIN := $(VENV)/bin
 BUDGET ?= quick
 RESULTS ?= results
-STAMP := $(VENV)/.installed-$(shell cat environment.lock installer.lock pyproject.toml | sha1sum | cut -c1-12)
-
-export JAX_PLATFORMS ?= cpu
+STAMP := $(VENV)/.installed-$(shell cat $(LOCK) installer.lock pyproject.toml | sha1sum | cut -c1-12)
 export PYTHONHASHSEED := 0
 export MPLBACKEND := Agg
 
@@ -17,10 +29,10 @@ venv: $(STAMP)
 
 # pip installs the pinned installer (installer.lock), which installs the pinned packages with their
 # bytecode compiled (a process that imports jax and brax without it takes seconds more each time).
-$(STAMP): environment.lock installer.lock pyproject.toml
+$(STAMP): $(LOCK) installer.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r installer.lock
-	$(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode --require-hashes --no-deps -r environment.lock
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode --require-hashes --no-deps -r $(LOCK)
 	$(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps --no-build-isolation -e .
 	@rm -f $(VENV)/.installed-*; touch $@
 
@@ -38,10 +50,14 @@ test: $(STAMP)
 unit: $(STAMP)
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests -m "not book"
 
-# Regenerate environment.lock from pyproject.toml (needs network to the package registry).
+# Regenerate both locks from pyproject.toml (needs network to the package registry): environment.lock,
+# then environment-cuda.lock with the `cuda` extra, constrained to environment.lock's pins (so the
+# two differ only by the CUDA packages), for Linux x86_64.
 lock:
 	@test -x .venv-lock/bin/uv || ($(PYTHON) -m venv .venv-lock && .venv-lock/bin/pip install --quiet --require-hashes --no-deps -r installer.lock)
 	.venv-lock/bin/uv pip compile pyproject.toml --extra dev --python-version 3.11 --generate-hashes -o environment.lock
+	.venv-lock/bin/uv pip compile pyproject.toml --extra dev --extra cuda --python-version 3.11 \
+	  --python-platform x86_64-manylinux_2_28 --generate-hashes -c environment.lock -o environment-cuda.lock
 
 clean-book:
 	rm -rf _build
