@@ -396,6 +396,58 @@ def test_slurm_parameters_ask_for_a_gpu_per_task_by_default():
     assert "slurm_partition" not in ClusterOptions().parameters("local", "x")
 
 
+def fake_slurm(folder: Path, monkeypatch) -> Path:
+    """srun and sbatch stand-ins on PATH: sbatch keeps each script it is given in ``folder`` and
+    answers as SLURM does. Returns ``folder``."""
+    folder.mkdir()
+    (folder / "srun").write_text("#!/bin/sh\nexit 0\n")
+    (folder / "sbatch").write_text(f'#!/bin/sh\ncp "$1" "{folder}/script.$$.sh"\necho "Submitted batch job 4242"\n')
+    for tool in ("srun", "sbatch"):
+        (folder / tool).chmod(0o755)
+    monkeypatch.setenv("PATH", f"{folder}{os.pathsep}{os.environ['PATH']}")
+    return folder
+
+
+@pytest.mark.parametrize("gpus", ["gres", "gpus-per-task"])
+def test_a_slurm_array_on_gpus_asks_for_them_and_runs_in_the_cuda_environment(tmp_path, monkeypatch, gpus):
+    slurm = fake_slurm(tmp_path / "bin", monkeypatch)
+    request = dict(gres="gpu:a100:1") if gpus == "gres" else dict(gpus_per_task=2)
+    options = ClusterOptions(partition="gpu", device="cuda", python="/shared/dimreturn/.venv-cuda/bin/python", **request)
+    summary = run(tmp_path, executor="slurm", cluster=options, wait=False, methods=TWO_METHODS)
+    assert [o.status for o in summary.outcomes] == ["submitted"] * len(SMOKE_TWO)
+    [script] = [p.read_text() for p in slurm.glob("script.*.sh")]  # one array
+    assert f"#SBATCH --array=0-{len(SMOKE_TWO) - 1}%" in script and "#SBATCH --partition=gpu" in script
+    if gpus == "gres":
+        assert "#SBATCH --gres=gpu:a100:1" in script and "--gpus-per-node" not in script
+    else:
+        assert "#SBATCH --gpus-per-node=2" in script and "--gres" not in script
+    setup, command = script.split("# setup\n")[1].split("# command\n")
+    assert setup.split() == ["unset", "JAX_PLATFORMS"]  # the submitting shell's cpu does not reach the task
+    assert "/shared/dimreturn/.venv-cuda/bin/python -u -m submitit.core._submit" in command
+    # The CPU environment, as before: this interpreter, no setup.
+    cpu = fake_slurm(tmp_path / "bin-cpu", monkeypatch)
+    run(tmp_path / "cpu", executor="slurm", cluster=ClusterOptions(gpus_per_task=0), wait=False, methods=TWO_METHODS)
+    [script] = [p.read_text() for p in cpu.glob("script.*.sh")]
+    assert "unset JAX_PLATFORMS" not in script and f"{sys.executable} -u -m submitit.core._submit" in script
+
+
+def test_the_cli_refuses_a_cuda_environment_it_cannot_use_before_submitting(tmp_path, monkeypatch, capsys):
+    fake_slurm(tmp_path / "bin", monkeypatch)
+    monkeypatch.setattr(sweep_module, "cuda_python", lambda: tmp_path / "none" / "bin" / "python")
+    common = ["sac_main", "--budget", "smoke", "--results", str(tmp_path / "r")]
+    for argv, error in (
+            (["--device", "cuda"], "argument --device: allowed only with --executor slurm"),
+            (["--executor", "slurm", "--device", "cuda", "--gpus-per-task", "0"],
+             "argument --device cuda: the tasks ask for no GPU (--gpus-per-task 0 and no --gres)"),
+            (["--executor", "slurm", "--device", "cuda"],
+             f"argument --device cuda: no CUDA environment at {tmp_path / 'none' / 'bin' / 'python'}; make it with "
+             "`make venv DEVICE=cuda`")):
+        with pytest.raises(SystemExit) as exited:
+            cli(*common, *argv)
+        assert exited.value.code == 2 and error in capsys.readouterr().err
+    assert not (tmp_path / "r").exists() and not list((tmp_path / "bin").glob("script.*"))
+
+
 def test_a_preempted_task_is_requeued_and_completes(tmp_path, monkeypatch):
     # SLURM signals a preempted task (USR2, as submitit asks); submitit's handler in the task
     # calls ClusterTask.checkpoint and requeues. Here through submitit's local executor.

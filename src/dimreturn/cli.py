@@ -7,6 +7,10 @@ The one entry point: ``python -m dimreturn.book ARGS`` (``make book``) is ``dimr
 Every argument is validated (argparse choices, then :class:`~dimreturn.config.Config` and the
 grid) before anything is compiled, and the results store is checked writable before anything
 trains; a bad one exits with status 2 and one line naming the option.
+
+Before anything trains, ``sweep`` and ``book`` print the device JAX will use and, at the paper
+budget, the missing runs' device-hours (:mod:`dimreturn.device`); they refuse the paper budget on
+a CPU without ``--yes`` (status 2, one line with the estimate, nothing compiled or written).
 """
 
 from __future__ import annotations
@@ -104,6 +108,8 @@ def add_pool_options(p: argparse.ArgumentParser, jobs_default: int, jobs_help: s
                         "runs without an estimate are not started")
     p.add_argument("--dry-run", action="store_true",
                    help="list what is stored, what is missing and its estimated hours at --jobs; run nothing")
+    p.add_argument("--yes", action="store_true",
+                   help="start the paper budget even where its runs would train on a CPU (refused without it)")
     p.add_argument("--run-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other trainers
     p.add_argument("--estimate-fn", metavar="MODULE:FUNCTION", help=argparse.SUPPRESS)  # tests, other cost tables
 
@@ -117,6 +123,43 @@ def planning(args: argparse.Namespace, parser: argparse.ArgumentParser, now: flo
                     deadline=None if args.hours is None else now + args.hours * 3600)
     except ValueError as error:
         parser.error(str(error))
+
+
+def device_and_cost(command: str, args: argparse.Namespace, plan: dict[str, Any],
+                    missing: Callable[[], Sequence], cluster=None) -> Any:
+    """Print the device the runs will use and, at the paper budget, the device-hours of the runs
+    ``missing()`` lists; set ``plan["estimate"]`` to the device's estimator unless ``--estimate-fn``
+    gave one. Returns the lines printed, or 2 (after one line on stderr) where JAX cannot start,
+    or where the paper budget would train on a CPU without ``--yes`` (not for ``--dry-run``)."""
+    from dimreturn import device as dev
+
+    if cluster is not None and args.executor == "slurm":
+        env = f"environment {cluster.task_python() or sys.executable}"
+        gpus = cluster.gres or f"{cluster.gpus_per_task} GPU(s)"
+        device = (dev.Device("gpu", f"GPU per task ({gpus})", where=f"SLURM tasks, {env}")
+                  if cluster.device == "cuda" else dev.Device("cpu", "cpu", where=f"SLURM tasks, {env}"))
+    else:
+        try:
+            device = dev.local_device()
+        except RuntimeError as error:
+            print(f"dimreturn {command}: error: {error}", file=sys.stderr)
+            return 2
+    plan["estimate"] = plan["estimate"] or dev.estimator(device)
+    lines = [f"device: {device} (JAX {_jax_version()})"]
+    if args.budget == "paper":
+        todo = list(missing())
+        cost = dev.cost_line(device, todo, plan["estimate"])
+        if todo and not device.accelerator and not args.yes and not args.dry_run:
+            print(dev.refusal(command, device, cost), file=sys.stderr)
+            return 2
+        lines.append(f"cost at budget paper: {cost}")
+    return lines
+
+
+def _jax_version() -> str:
+    from importlib.metadata import version
+
+    return version("jax")
 
 
 #: The expansions that roll out a dynamics model (``--model`` applies to these only).
@@ -191,7 +234,7 @@ def run_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 # ----- dimreturn sweep ---------------------------------------------------------------------------
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     from dimreturn.grids import GRIDS
-    from dimreturn.sweep import ClusterOptions
+    from dimreturn.sweep import DEVICES, ClusterOptions
 
     p = subparsers.add_parser(
         "sweep", help="run a named grid of the paper into the results store",
@@ -210,7 +253,12 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     cache.add_argument("--no-jax-cache", action="store_true", help="compile everything afresh")
     c = p.add_argument_group("cluster (slurm, submitit-local)")
     c.add_argument("--partition")
-    c.add_argument("--gpus-per-task", type=int, default=ClusterOptions.gpus_per_task)
+    c.add_argument("--gpus-per-task", type=int, default=ClusterOptions.gpus_per_task,
+                   help=f"GPUs each task asks for (sbatch --gpus-per-node; default {ClusterOptions.gpus_per_task})")
+    c.add_argument("--gres", help="a generic resource request instead of --gpus-per-task, e.g. gpu:a100:1")
+    c.add_argument("--device", choices=DEVICES, default="cpu",
+                   help="slurm: the environment each task runs in: cuda, the CUDA lock's (make venv DEVICE=cuda); "
+                        "default cpu, the one running this command")
     c.add_argument("--cpus-per-task", type=int, default=ClusterOptions.cpus_per_task)
     c.add_argument("--mem-gb", type=float, default=ClusterOptions.mem_gb)
     c.add_argument("--timeout-min", type=int, default=ClusterOptions.timeout_min)
@@ -227,23 +275,42 @@ def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
     overrides = dict(envs=args.envs, horizons=args.horizons, methods=args.methods, gammas=args.gammas,
                      seeds=args.seeds)
+    from dimreturn.store import Store
+
     now = time.time()
     plan = planning(args, parser, now)
-    if not _writable("sweep", "--results", args.results, dry_run=args.dry_run):
+    if args.device == "cuda" and args.executor != "slurm":
+        parser.error("argument --device: allowed only with --executor slurm (elsewhere the runs use the environment "
+                     "running this command: make venv DEVICE=cuda makes the CUDA one)")
+    cluster = ClusterOptions(partition=args.partition, gpus_per_task=args.gpus_per_task, gres=args.gres,
+                             device=args.device, cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
+                             timeout_min=args.timeout_min, array_parallelism=args.array_parallelism)
+    if args.device == "cuda" and not cluster.gpus:
+        parser.error("argument --device cuda: the tasks ask for no GPU (--gpus-per-task 0 and no --gres)")
+    if args.device == "cuda" and not Path(cluster.task_python()).is_file():
+        parser.error(f"argument --device cuda: no CUDA environment at {cluster.task_python()}; make it with "
+                     f"`make venv DEVICE=cuda` (on a filesystem the nodes share)")
+    if not _writable("sweep", "--results", args.results, dry_run=True):
         return 2
     try:
+        resolved = get_grid(args.grid).resolve(args.budget, **overrides)
         if args.methods:  # an expansion method asked for at H = 0 gets the shared baseline: say so
-            baseline = [c for c in get_grid(args.grid).resolve(args.budget, **overrides).configs if c.horizon == 0]
+            baseline = [c for c in resolved.configs if c.horizon == 0]
             if baseline:
                 print(f"dimreturn sweep: --methods {' '.join(args.methods)} at H = 0 is "
                       f"{baseline_run(*baseline)}", flush=True)
+        store = Store(args.results, read_only=True)
+        said = device_and_cost("sweep", args, plan, lambda: [c for c in resolved.configs if not store.has(c)],
+                               cluster)
+        if said == 2:
+            return 2
+        print("\n".join(said), flush=True)
         if args.dry_run:
             print(dry_run(args.grid, args.budget, args.results, jobs=args.jobs, deadline=plan["deadline"],
                           estimate=plan["estimate"], now=now, **overrides))
             return 0
-        cluster = ClusterOptions(partition=args.partition, gpus_per_task=args.gpus_per_task,
-                                 cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
-                                 timeout_min=args.timeout_min, array_parallelism=args.array_parallelism)
+        if not _writable("sweep", "--results", args.results):
+            return 2
         summary = sweep(args.grid, args.budget, executor=args.executor, results=args.results, jobs=args.jobs,
                         compilation_cache=False if args.no_jax_cache else args.jax_cache,
                         cluster=cluster, wait=not args.no_wait, **plan, **overrides)
@@ -281,23 +348,34 @@ def book_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     run, a notebook or the build failed, 2 for bad arguments, 130 when interrupted (143 for SIGTERM),
     its kernel and the kernel's workers stopped first."""
     from dimreturn.book.chapters import CHAPTERS, resolve
-    from dimreturn.book.driver import make_book
+    from dimreturn.book.driver import grid_configs, make_book
 
     if args.hours is not None and not (args.train_only or args.dry_run):
         parser.error("argument --hours: allowed only with --train-only or --dry-run (the notebooks train "
                      "without a deadline)")
     if args.run_fn and not args.train_only:
         parser.error("argument --run-fn: allowed only with --train-only (the notebooks train with dimreturn.train.run)")
+    from dimreturn.store import Store
+
     now = time.time()
     plan = planning(args, parser, now)
     results = resolve(args.results)
-    if not _writable("book", "--results", results, dry_run=args.dry_run):  # before any notebook trains
+    if not _writable("book", "--results", results, dry_run=True):  # before any notebook trains
         return 2
     mode = ("dry-run" if args.dry_run else "train-only" if args.train_only else
             "no-build" if args.no_build else "build")
     chapters = [c for c in CHAPTERS if not args.only or c.name in args.only]
+
+    def missing():
+        store = Store(results, read_only=True)
+        distinct = {c.key: c for configs in grid_configs(args.budget, chapters).values() for c in configs}
+        return [c for c in distinct.values() if not store.has(c)]
+
+    said = device_and_cost("book", args, plan, missing)
+    if said == 2 or (not args.dry_run and not _writable("book", "--results", results)):
+        return 2
     return make_book(args.budget, results, chapters, mode=mode, executor=args.executor, jobs=args.jobs,
-                     log_output=args.log_output, now=now, **plan)
+                     log_output=args.log_output, now=now, preamble=said, **plan)
 
 
 #: Each command: (mount its parser on the subparsers, run it with the parsed arguments and its parser).

@@ -116,11 +116,23 @@ class Probe:
     segment_cpu_s: list[float]
     eval_cpu_s: float
     step_cpu_s: float
-    machine: dict = field(default_factory=dict)  # cpu, cores, load before, code, date
+    machine: dict = field(default_factory=dict)  # cpu, cores, device, load before, code, date
 
     @property
     def cfg(self) -> Config:
         return Config.from_dict(self.config)
+
+    @property
+    def device(self) -> str:
+        """The device it was made on (:func:`device_label`); a probe that names none was made with
+        ``JAX_PLATFORMS=cpu``, before the device was recorded."""
+        return self.machine.get("device", "cpu")
+
+    def cost(self, piece: str) -> float:
+        """The seconds an estimate uses of ``piece`` (compile, start, eval, step): CPU seconds on a
+        CPU; on an accelerator wall seconds (the process's CPU seconds are the host's, not the
+        device's)."""
+        return getattr(self, f"{piece}_cpu_s" if self.device == "cpu" else f"{piece}_s")
 
 
 class _Clock:
@@ -134,17 +146,28 @@ class _Clock:
         self.wall, self.cpu = time.perf_counter() - self._wall, time.process_time() - self._cpu
 
 
+def device_label(platform: str, kind: str) -> str:
+    """How a probe names the device it was made on: ``cpu``, or ``<platform>:<JAX's device kind>``
+    (``gpu:NVIDIA H100 80GB HBM3``)."""
+    return "cpu" if platform == "cpu" else f"{platform}:{kind}"
+
+
 def _machine() -> dict:
+    import jax
+
     from dimreturn import provenance
 
     git = provenance.git_state()
-    return dict(cpu=provenance.cpu_model(), cores=os.cpu_count(), load_before=os.getloadavg()[0],
+    first = jax.devices()[0]
+    return dict(cpu=provenance.cpu_model(), cores=os.cpu_count(), device=device_label(first.platform, first.device_kind),
+                load_before=os.getloadavg()[0],
                 code=git["commit"], dirty=git["dirty"],
                 date=datetime.now(timezone.utc).isoformat(timespec="seconds"))
 
 
-def measure(config: Config, segments: int = SEGMENTS) -> Probe:
-    """Time ``config``'s compile, start, ``segments`` cut intervals and one evaluation alone."""
+def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) -> Probe:
+    """Time ``config``'s compile, start, ``segments`` cut intervals and one evaluation alone;
+    ``steps``: env steps of a segment at most (default :data:`SEGMENT_STEPS` of its family)."""
     import dataclasses
 
     import jax
@@ -154,7 +177,7 @@ def measure(config: Config, segments: int = SEGMENTS) -> Probe:
     machine = _machine()
     train = Train(config)
     real = train.schedule
-    steps = min(real.steps_per_interval, SEGMENT_STEPS[config.preset.family])
+    steps = min(real.steps_per_interval, steps or SEGMENT_STEPS[config.preset.family])
     train.schedule = dataclasses.replace(real, steps_per_interval=steps)
     keys = train.keys()
     with _Clock() as compiled:
@@ -205,6 +228,10 @@ class CostTable:
         text = json.dumps(dict(probes=[asdict(p) for p in probes]), indent=1, sort_keys=True) + "\n"
         return write_atomic(path, text.encode())
 
+    def for_device(self, device: str) -> "CostTable":
+        """The probes made on ``device`` (:func:`device_label`: ``cpu``, ``gpu:<kind>``)."""
+        return CostTable(p for p in self.probes.values() if p.device == device)
+
     def add(self, probe: Probe) -> None:
         self.probes[probe.key] = probe
 
@@ -217,22 +244,22 @@ class CostTable:
         by_kind = self._by_kind()
         exact = by_kind.get(kind(config))
         if exact is not None:
-            return Estimate(exact.compile_cpu_s, _run_s(config, exact, exact.step_cpu_s), "measured")
+            return Estimate(exact.cost("compile"), _run_s(config, exact, exact.cost("step")), "measured")
         expanded = [p for p in self.probes.values() if family(p.cfg) == family(config) and p.cfg.horizon > 0]
         if not expanded or config.horizon == 0:
             return None
         nearest = min(expanded, key=lambda p: abs(p.cfg.horizon - config.horizon))
-        points = [(p.cfg.horizon, p.step_cpu_s / _seed_scale(p.cfg, nearest.cfg)) for p in expanded]
+        points = [(p.cfg.horizon, p.cost("step") / _seed_scale(p.cfg, nearest.cfg)) for p in expanded]
         plain = by_kind.get(_plain_kind(config))  # the same agent at H = 0: the line's start
         if plain is not None:
-            points.append((0, plain.step_cpu_s / _seed_scale(plain.cfg, nearest.cfg)))
+            points.append((0, plain.cost("step") / _seed_scale(plain.cfg, nearest.cfg)))
         if len(points) < 2:
             return None
         step_s = _line(points, config.horizon)
         # The compile is mostly the expansion's machinery, not its length: a line through the
         # family's own probes, or the one probe's.
-        compile_s = (_line([(p.cfg.horizon, p.compile_cpu_s) for p in expanded], config.horizon)
-                     if len(expanded) >= 2 else expanded[0].compile_cpu_s)
+        compile_s = (_line([(p.cfg.horizon, p.cost("compile")) for p in expanded], config.horizon)
+                     if len(expanded) >= 2 else expanded[0].cost("compile"))
         return Estimate(compile_s, _run_s(config, nearest, step_s), "fitted")
 
     def check(self, runs: Sequence[tuple[Config, float, float]]) -> list[dict]:
@@ -258,8 +285,8 @@ def _run_s(config: Config, probe: Probe, step_s_at_probe_seeds: float) -> float:
 
     sch = schedule(config)
     scale = _seed_scale(config, probe.cfg)
-    start = probe.start_cpu_s * scale * (sch.warmup_steps / max(schedule(probe.cfg).warmup_steps, 1))
-    return start + sch.num_intervals * scale * (sch.steps_per_interval * step_s_at_probe_seeds + probe.eval_cpu_s)
+    start = probe.cost("start") * scale * (sch.warmup_steps / max(schedule(probe.cfg).warmup_steps, 1))
+    return start + sch.num_intervals * scale * (sch.steps_per_interval * step_s_at_probe_seeds + probe.cost("eval"))
 
 
 def _line(points: Sequence[tuple[float, float]], x: float) -> float:
@@ -309,15 +336,15 @@ def probe_set(configs: Sequence[Config]) -> list[Config]:
                                                      c.env, c.method))
 
 
-def default_estimate(config: Config) -> Estimate | None:
-    """:func:`estimate` with the committed cost table,
+def default_estimate(config: Config, table: CostTable | None = None) -> Estimate | None:
+    """:func:`estimate` with the committed cost table (or ``table``),
     less the part of the run its checkpoint already holds (:func:`dimreturn.checkpoint.progress`:
     a resumed run trains only its remaining intervals; its compile is counted whole)."""
     import dataclasses
 
     from dimreturn import checkpoint
 
-    whole = estimate(config)
+    whole = estimate(config, table)
     done = checkpoint.progress(config) if whole is not None else 0.0
     return whole if not done else dataclasses.replace(whole, run_s=whole.run_s * (1.0 - done))
 
@@ -327,27 +354,29 @@ def _name(c: Config) -> str:
 
 
 # ----- command line -------------------------------------------------------------------------------
-def _probe_worker(config_dict: dict, send) -> None:
+def _probe_worker(config_dict: dict, send, steps: int | None = None) -> None:
     from dimreturn.compile_cache import enable_compilation_cache
 
     try:
         enable_compilation_cache()
-        send.send(("ok", asdict(measure(Config.from_dict(config_dict)))))
+        send.send(("ok", asdict(measure(Config.from_dict(config_dict), steps=steps))))
     except Exception as error:  # reported, the other probes go on
         send.send(("error", f"{type(error).__name__}: {error}"))
     send.close()
 
 
 def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | None = None,
-                    worker: Callable[[dict, Any], None] = _probe_worker) -> CostTable:
-    """Probe (``jobs`` at a time, each in its own process) what the table lacks for ``budget``.
-    A probe that fails or whose process dies is reported; the others go on. ``worker(config
-    dict, connection)`` runs in the probe's process (a test replaces it)."""
+                    worker: Callable[[dict, Any], None] = _probe_worker,
+                    configs: Sequence[Config] | None = None) -> CostTable:
+    """Probe (``jobs`` at a time, each in its own process) what the table lacks for ``budget``
+    (or of ``configs``, in their order). A probe that fails or whose process dies is reported; the
+    others go on. ``worker(config dict, connection)`` runs in the probe's process (a test replaces it)."""
     from tqdm.auto import tqdm
 
     table = CostTable.load(table_path)
     have = set(table._by_kind())
-    todo = [c for c in probe_set(budget_configs(budget)) if kind(c) not in have][:limit]
+    wanted = probe_set(budget_configs(budget)) if configs is None else configs
+    todo = [c for c in wanted if kind(c) not in have][:limit]
     context = multiprocessing.get_context("spawn")
     running: dict = {}
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the finally below ends the probes

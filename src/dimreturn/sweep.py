@@ -12,7 +12,9 @@
     ``jobs`` at a time; the same code path as ``slurm``, minus the scheduler.
 ``slurm``
     a SLURM job array through submitit, one config per task (its seeds are vmapped into one
-    program by the training code), a GPU per task by default. Tasks are checkpointable: on
+    program by the training code), a GPU per task by default (or ``gres``); with ``device="cuda"``
+    each task runs in the CUDA environment (``make venv DEVICE=cuda``: ``.venv-cuda``, from
+    ``environment-cuda.lock``), with ``JAX_PLATFORMS`` unset. Tasks are checkpointable: on
     preemption or timeout submitit requeues them, and a requeued task finds a record stored
     by its earlier attempt and stops.
 
@@ -61,6 +63,19 @@ from dimreturn.records import RunResult
 from dimreturn.store import Quarantined, Store
 
 EXECUTORS = ("local", "submitit-local", "slurm")
+#: The environments a SLURM task can run in: the CPU lock's, or the CUDA lock's (:func:`cuda_python`).
+DEVICES = ("cpu", "cuda")
+#: What a SLURM task in the CUDA environment runs first: the submitting shell's ``JAX_PLATFORMS``
+#: (the Makefile exports ``cpu``; sbatch passes the environment on) must not force the CPU.
+CUDA_SETUP = ("unset JAX_PLATFORMS",)
+
+
+def cuda_python() -> Path:
+    """The interpreter of the CUDA environment of the repository holding this package
+    (``make venv DEVICE=cuda``)."""
+    from dimreturn.device import CUDA_VENV
+
+    return Path(__file__).resolve().parents[2] / CUDA_VENV / "bin" / "python"
 #: ``run_fn(config, progress=bool) -> RunResult``: what a sweep calls to train one config.
 RunFn = Callable[..., RunResult]
 
@@ -255,7 +270,10 @@ class ClusterTask:
 class ClusterOptions:
     """Resources per task for the submitit executors (``slurm``, and ``submitit-local``).
 
-    ``gpus_per_task``: the GPUs each config's task asks for (0 for CPU clusters).
+    ``gpus_per_task``: the GPUs each config's task asks for (``--gpus-per-node``; 0 for CPU
+    clusters); ``gres``: a generic resource request instead, e.g. ``gpu:a100:1`` (``--gres``).
+    ``device``: the environment a SLURM task runs in (:data:`DEVICES`): ``cuda`` runs
+    ``python`` (default :func:`cuda_python`) after :data:`CUDA_SETUP`; ``cpu`` this interpreter.
     ``additional``: further sbatch options, e.g. ``{"account": "rl", "qos": "normal"}``;
     ``setup``: shell lines run before each task, e.g. ``("module load cuda",)``.
     """
@@ -270,16 +288,36 @@ class ClusterOptions:
     result_grace_s: float = 15.0  # a task gone from the queue has this long to show its result file
     additional: Mapping[str, Any] = field(default_factory=dict)
     setup: tuple[str, ...] = ()
+    gres: str | None = None
+    device: str = "cpu"
+    python: str | None = None
+
+    def __post_init__(self):
+        if self.device not in DEVICES:
+            raise ValueError(f"device {self.device!r} is not allowed; allowed: {', '.join(DEVICES)}")
+
+    @property
+    def gpus(self) -> bool:
+        """Whether a task asks for a GPU."""
+        return self.gpus_per_task > 0 or bool(self.gres)
+
+    def task_python(self) -> str | None:
+        """The interpreter a SLURM task runs (None: this one)."""
+        return self.python or (str(cuda_python()) if self.device == "cuda" else None)
 
     def parameters(self, cluster: str, name: str) -> dict[str, Any]:
         common = dict(name=name, timeout_min=self.timeout_min, nodes=1, tasks_per_node=1,
                       cpus_per_task=self.cpus_per_task, gpus_per_node=self.gpus_per_task, mem_gb=self.mem_gb)
         if cluster != "slurm":
             return common
+        setup = list(CUDA_SETUP if self.device == "cuda" else ()) + list(self.setup)
         slurm = dict(slurm_array_parallelism=self.array_parallelism,
-                     slurm_additional_parameters=dict(self.additional), slurm_setup=list(self.setup))
+                     slurm_additional_parameters=dict(self.additional), slurm_setup=setup)
         if self.partition:
             slurm["slurm_partition"] = self.partition
+        if self.gres:  # instead of --gpus-per-node
+            common.pop("gpus_per_node")
+            slurm["slurm_gres"] = self.gres
         return {**common, **slurm}
 
 
@@ -304,7 +342,9 @@ def _on_submitit(todo: Sequence[Config], task: Task, cluster: str, options: Clus
         return
     import submitit
 
-    executor = submitit.AutoExecutor(folder=store.root / ".submitit" / "%j", cluster=cluster)
+    python = options.task_python() if cluster == "slurm" else None
+    executor = submitit.AutoExecutor(folder=store.root / ".submitit" / "%j", cluster=cluster,
+                                     **({"slurm_python": python} if python else {}))
     executor.update_parameters(**options.parameters(cluster, name))
     work = ClusterTask(task)
     if cluster == "slurm":

@@ -4,7 +4,8 @@
 (the same as ``dimreturn book``; the options are parsed in :mod:`dimreturn.cli`), which calls
 :func:`make_book`:
 
-0. it prints, per grid, the runs stored and missing and the estimated hours of the missing ones
+0. it prints the device the runs use and, at the paper budget, what the missing runs cost on it
+   (the ``preamble`` :func:`dimreturn.cli.device_and_cost` gives), then, per grid, the runs stored and missing and the estimated hours of the missing ones
    at ``--jobs`` (:func:`outlook`; ``--dry-run`` prints only that). ``--train-only`` then trains
    every missing run of the book in one pool, longest first, within ``--hours`` if given, and
    executes no notebook (:func:`train_only`); the notebooks themselves train without a deadline.
@@ -357,14 +358,15 @@ MODES = ("dry-run", "train-only", "no-build", "build")
 
 def make_book(budget: str, results: Path, chapters: Sequence[Chapter] = CHAPTERS, *, mode: str = "build",
               executor: str = "local", jobs: int = 2, log_output: bool = False, deadline: float | None = None,
-              estimate=None, run_fn=None, now: float | None = None) -> int:
+              estimate=None, run_fn=None, now: float | None = None, preamble: Sequence[str] = ()) -> int:
     """``dimreturn book``, its options checked (:mod:`dimreturn.cli`): print the :func:`outlook`
     of ``chapters``, then by ``mode`` stop (``dry-run``), train what they lack in one pool
     (``train-only``, with ``deadline``, ``estimate`` and ``run_fn`` as in :func:`train_only`),
     execute their notebooks (``no-build``), or execute them and render the book (``build``).
     Returns the command's exit status: 0, 1 if a run, a notebook or the build failed, 130 if
     interrupted by SIGINT (Ctrl-C), 143 by SIGTERM -- each after stopping the kernel and the
-    runs it had started (:func:`_interrupts_stop`), with one line on stderr."""
+    runs it had started (:func:`_interrupts_stop`), with one line on stderr. ``preamble``: lines
+    printed below the header (the device and the cost, :func:`dimreturn.cli.device_and_cost`)."""
     from dimreturn.sweep import signals_raise
 
     if mode not in MODES:
@@ -372,7 +374,7 @@ def make_book(budget: str, results: Path, chapters: Sequence[Chapter] = CHAPTERS
     try:
         with signals_raise(signal.SIGINT, signal.SIGTERM):  # the jupyter-book subprocess is stopped too
             return _make_book(budget, results, chapters, mode, executor, jobs, log_output, deadline, estimate,
-                              run_fn, now)
+                              run_fn, now, preamble)
     except KeyboardInterrupt as interrupt:
         print(INTERRUPTED, file=sys.stderr)
         return getattr(interrupt, "status", 130)
@@ -382,9 +384,12 @@ def make_book(budget: str, results: Path, chapters: Sequence[Chapter] = CHAPTERS
 INTERRUPTED = "interrupted; what finished is stored, the same command resumes"
 
 
-def _make_book(budget, results, chapters, mode, executor, jobs, log_output, deadline, estimate, run_fn, now) -> int:
+def _make_book(budget, results, chapters, mode, executor, jobs, log_output, deadline, estimate, run_fn, now,
+               preamble=()) -> int:
     now = time.time() if now is None else now
     print(f"dimreturn book at budget '{budget}' ({budget_summary(budget)}); results store {results}", flush=True)
+    for line in preamble:
+        print(line, flush=True)
     print(outlook(budget, results, chapters, jobs=jobs, deadline=deadline, estimate=estimate, now=now,
                   read_only=mode == "dry-run"), flush=True)
     if mode == "dry-run":
