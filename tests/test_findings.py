@@ -109,6 +109,12 @@ def test_gradients_that_grow_or_shrink_with_the_horizon():
     assert findings.gradients_grow(curves.iloc[:0], "sac-ae-oracle").verdict == UNMEASURED
     short = findings.gradients_grow(curves[curves["horizon"] <= 1], "sac-ae-oracle")
     assert short.verdict == UNSETTLED and "shorter than the H = 3" in short.evidence
+    # A seed whose gradient std is 0 throughout (no update before the run ended, as at smoke): no
+    # ratio on the log scale, so not settled, with the reason.
+    silent = curves.assign(actor_grad_std=np.where((curves["horizon"] == 0) & (curves["seed"] == 0), 0.0,
+                                                   curves["actor_grad_std"]))
+    none = findings.gradients_grow(silent, "sac-ae-oracle")
+    assert none.verdict == UNSETTLED and "peak actor-gradient std is 0 at H = 0" in none.evidence
 
 
 def saturation(verdicts, all_verdict=None):

@@ -265,6 +265,12 @@ def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, cl
             continue
         h0, h1 = hs[0], hs[-1]
         x, y = peaks.loc[h1].to_numpy(float), peaks.loc[h0].to_numpy(float)
+        if (x <= 0).any() or (y <= 0).any():  # a seed that measured no gradient: no ratio on the log scale
+            verdicts.append(UNSETTLED)
+            parts.append(f"{env_label(env)}: a seed's peak {kind}-gradient std is 0 at H = {h0 if (y <= 0).any() else h1}, "
+                         "so the ratio is undefined")
+            unsettled.append((env_label(env), None, f"runs whose every seed measures a {kind} gradient"))
+            continue
         interval = iv.log_ratio(x, y)
         short = h1 < LONG_HORIZON
         verdicts.append(UNSETTLED if short else _grows(interval))
