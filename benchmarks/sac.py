@@ -150,7 +150,7 @@ class Compiled:
         self.compile_s = time.perf_counter() - t0
         tr = self.train
         rs = jax.eval_shape(tr.start, keys)
-        self.evaluate = jax.jit(tr._over_seeds(lambda r: tr.evaluate(r, r.key))).lower(rs).compile(
+        self.evaluate = jax.jit(tr.over_seeds(lambda r: tr.evaluate(r, r.key))).lower(rs).compile(
             tr.config.compiler_options)
 
     def __call__(self) -> dict:

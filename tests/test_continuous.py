@@ -35,7 +35,7 @@ def test_critic_targets_carry_no_gradient(expansion, horizon):
         batch = jax.tree_util.tree_map(lambda x: x[:, 0], batch)
 
     def tied(critic):  # the critic also appears inside the target
-        return ag._critic_loss(critic, p.replace(target_critic=critic), None, rs.norm, batch, k_t)[0]
+        return ag.critic_loss(critic, p.replace(target_critic=critic), None, rs.norm, batch, k_t)[0]
 
     y, _ = ag.critic_target(p.replace(target_critic=p.critic), None, rs.norm, batch, k_t)
     first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if expansion == "retrace" else batch
@@ -90,7 +90,7 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
         norm = to64(rs.norm)
         batch = to64(batch_of(tr, rs, jax.random.PRNGKey(5), 4))
         key = jax.random.PRNGKey(7)
-        loss = lambda pp: ag._actor_loss(pp, p, None, norm, batch, key)[0]  # noqa: E731
+        loss = lambda pp: ag.actor_loss(pp, p, None, norm, batch, key)[0]  # noqa: E731
         g = jax.grad(loss)(p.policy)
         direction = jax.tree_util.tree_map(lambda x: jax.random.normal(jax.random.PRNGKey(x.size), x.shape, x.dtype), p.policy)
         analytic = sum(float((a * d).sum()) for a, d in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(direction)))
@@ -102,7 +102,7 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
         # The expanded objective differs from the H = 0 one (the model is really used).
         plain = Config("inverted_pendulum", agent=agent, budget="smoke")
         tr0 = Train(plain, env=env)
-        assert abs(float(loss(p.policy)) - float(tr0.agent._actor_loss(p.policy, p, None, norm, batch, key)[0])) > 1e-6
+        assert abs(float(loss(p.policy)) - float(tr0.agent.actor_loss(p.policy, p, None, norm, batch, key)[0])) > 1e-6
 
 
 class PoisonedAgent:
@@ -168,7 +168,7 @@ def test_a_diverged_seed_gets_back_the_agent_it_had_at_the_start_of_that_interva
 
 
 def test_the_gradient_std_flags_an_update_before_a_parameter_can_overflow():
-    """Why no parameter is checked (``Train._update``): a finite gradient element whose square
+    """Why no parameter is checked (``Train.update``): a finite gradient element whose square
     overflows float32 already makes the gradient's std non-finite; NaN and inf elements make
     every statistic non-finite."""
     from dimreturn.train_utils import grad_stats
@@ -232,7 +232,7 @@ def test_retrace_target_on_replay_windows_matches_the_recursive_definition(agent
     offsets = np.random.default_rng(0).uniform(-1, 1, w["log_prob"].shape)
     w["log_prob"] = np.asarray([[_tanh_gaussian_log_prob(mean[i, t], std[i, t], w["raw_action"][i, t]) + offsets[i, t]
                                  for t in range(H + 1)] for i in range(offsets.shape[0])], np.float32)
-    y = np.asarray(ag._retrace_target(p, norm, jax.tree_util.tree_map(jnp.asarray, w), key))
+    y = np.asarray(ag.retrace_target(p, norm, jax.tree_util.tree_map(jnp.asarray, w), key))
     gamma, kinds, traces = cfg.gamma, set(), []
     for i in range(y.shape[0]):
         ends = [t for t in range(H + 1) if w["terminated"][i, t] or w["truncated"][i, t]]

@@ -46,8 +46,10 @@ class ContinuousAgent:
     """SAC (``config.agent == 'sac'``) or DDPG (``'ddpg'``) with the configured expansion: an
     :class:`~dimreturn.contracts.Agent`.
 
-    Public target helpers (the Q3 and appendix-A analyses use them): :meth:`dist`,
-    :meth:`target_action`, :meth:`policy_action`, :meth:`value`, :meth:`critic_target`.
+    Public helpers of the targets and objectives (the Q3, probe and appendix-A analyses and
+    the tests use them): :meth:`dist`, :meth:`target_action`, :meth:`policy_action`,
+    :meth:`value`, :meth:`critic_target`, :meth:`retrace_target`, :meth:`critic_loss`,
+    :meth:`actor_loss`.
     """
 
     draws_model_keys = True
@@ -160,7 +162,7 @@ class ContinuousAgent:
         """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance."""
         B = batch["reward"].shape[0]
         if self.expansion == "retrace":
-            return self._retrace_target(params, norm, batch, key), jnp.zeros(B)
+            return self.retrace_target(params, norm, batch, key), jnp.zeros(B)
         if self.expansion != "critic":  # plain SAC/DDPG target, eq:max_ent_critic_loss
             v = self.value(params, params.target_critic, norm, batch["next_obs"], key)
             y = jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None, 0))(
@@ -187,7 +189,7 @@ class ContinuousAgent:
                                 jax.random.split(k_roll, B))
         return y, pvar
 
-    def _retrace_target(self, params: Params, norm: Normalizer, w: Any, key: jax.Array) -> jax.Array:
+    def retrace_target(self, params: Params, norm: Normalizer, w: Any, key: jax.Array) -> jax.Array:
         """Retrace over replayed windows ``[B, H+1]`` (eq:n_step_retrace).
 
         One policy pass and one target-critic pass per window: both read ``s_t`` (``t = 1..H+1``)
@@ -208,9 +210,12 @@ class ContinuousAgent:
         return jax.vmap(estimators.retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
             w["reward"], q, v, traces, w["terminated"], w["truncated"], self.gamma, self.hp.retrace_lambda)
 
-    def _critic_loss(self, critic: Any, params: Params, model: Any, norm: Normalizer, batch: Any,
-                     key: jax.Array):
-        """``0.5 E[(Q_i(s, a) - y)^2]`` over both heads; the target ``y`` carries no gradient."""
+    def critic_loss(self, critic: Any, params: Params, model: Any, norm: Normalizer, batch: Any,
+                    key: jax.Array):
+        """``0.5 E[(Q_i(s, a) - y)^2]`` over both heads of ``critic``, ``y`` the
+        :meth:`critic_target` of ``params`` (carrying no gradient): ``eq:max_ent_critic_loss``,
+        ``eq:h_step_critic_loss`` of arXiv 2412.20537, or Retrace's. Returns the loss and ``(y,
+        particle variance)``."""
         y, pvar = jax.lax.stop_gradient(self.critic_target(params, model, norm, batch, key))
         first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if self.expansion == "retrace" else batch
         q = self.critic_net.apply(critic, norm(first["obs"]), first["action"])
@@ -229,9 +234,11 @@ class ContinuousAgent:
                 return jnp.tanh(self.policy_net.apply(policy_params, norm(obs))), jnp.zeros(())
         return act
 
-    def _actor_loss(self, policy_params: Any, params: Params, model: Any, norm: Normalizer,
-                    batch: Any, key: jax.Array) -> jax.Array:
-        """Minus the actor objective ``Q^H(s, a) - alpha log pi(a|s)``, ``a ~ pi`` reparameterised.
+    def actor_loss(self, policy_params: Any, params: Params, model: Any, norm: Normalizer,
+                   batch: Any, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Minus the actor objective ``Q^H(s, a) - alpha log pi(a|s)``, ``a ~ pi`` reparameterised,
+        of ``policy_params`` (the other networks and the temperature from ``params``); returns it
+        and ``log pi(a|s)`` at the replayed states (the temperature's update reads it).
 
         tex ``eq:max_ent_actor_loss`` (H = 0) and ``eq:h_step_actor_loss`` (actor expansion): the
         gradient flows through ``H`` model steps from the replayed ``s_0`` (through the physics
@@ -289,11 +296,11 @@ class ContinuousAgent:
 
         # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss.
         target_in = windows if self.expansion == "retrace" else batch
-        (critic_loss, (y, pvar)), cg = jax.value_and_grad(self._critic_loss, has_aux=True)(
+        (critic_loss, (y, pvar)), cg = jax.value_and_grad(self.critic_loss, has_aux=True)(
             p.critic, p, model, norm, target_in, k_target)
 
         # Actor, eq:max_ent_actor_loss / eq:h_step_actor_loss.
-        (actor_loss, logp), ag = jax.value_and_grad(self._actor_loss, has_aux=True)(
+        (actor_loss, logp), ag = jax.value_and_grad(self.actor_loss, has_aux=True)(
             p.policy, p, model, norm, batch, k_actor)
         upd, policy_opt = self.policy_tx.update(ag, state.policy_opt)
         c_upd, critic_opt = self.critic_tx.update(cg, state.critic_opt)

@@ -161,7 +161,7 @@ def measure(config: Config, segments: int = SEGMENTS) -> Probe:
         start, advance = train.compile(keys)
     with _Clock() as started:
         rs = jax.block_until_ready(start(keys))
-    evaluate = jax.jit(train._over_seeds(lambda pair: train.evaluate(*pair)))
+    evaluate = jax.jit(train.over_seeds(lambda pair: train.evaluate(*pair)))
     eval_keys = jax.random.split(jax.random.PRNGKey(1), config.seeds)
     jax.block_until_ready(evaluate((rs, eval_keys)))  # compile (not counted: the run's compile has it)
     segments_, evals = [], []

@@ -42,7 +42,7 @@ Conventions (:func:`count_jaxpr`):
 * a primitive without a rule counts nothing and is listed in ``unknown``.
 
 :func:`flops_per_update` applies this to one gradient update of a config (one seed):
-:meth:`dimreturn.train.Train._update` traced on the shapes of the run's state. The FLOPs inside
+:meth:`dimreturn.train.Train.update` traced on the shapes of the run's state. The FLOPs inside
 :data:`dimreturn.models.MODEL_SCOPE` (each step of the dynamics model within a rollout: the
 simulator for the oracle, the ensemble for the learned model) are counted apart as
 ``model_flops``, the model's share of the update.
@@ -537,7 +537,7 @@ def _table() -> FlopTable:
 
 def update_count(config: Config, table: bool = True) -> UpdateCount:
     """:class:`UpdateCount` of one gradient update of ``config``'s agent, one seed:
-    :meth:`dimreturn.train.Train._update` (the agent's update with its divergence check) traced
+    :meth:`dimreturn.train.Train.update` (the agent's update with its divergence check) traced
     with ``jax.make_jaxpr`` on the shapes of the run's state (``jax.eval_shape`` of its init; no
     training, no compilation). Cached in-process by ``config.key``; ``table``: read from the
     committed :class:`FlopTable` when it has the key and was made with the installed packages.
@@ -559,7 +559,7 @@ def trace_count(config: Config) -> UpdateCount:
     train = Train(config)  # its update is one seed's, whatever the config's seed count
     key = jax.random.PRNGKey(0)
     state = jax.eval_shape(train.init, key)
-    c = count(train._update, state, jax.ShapeDtypeStruct(key.shape, key.dtype), scope=MODEL_SCOPE)
+    c = count(train.update, state, jax.ShapeDtypeStruct(key.shape, key.dtype), scope=MODEL_SCOPE)
     out = UpdateCount(config.key, c.flops, c.scoped_flops, c.transcendentals, c.integer_ops, c.static_loops,
                       c.bounded_loops, c.unbounded_loops, c.unbounded_flops, tuple(sorted(c.unknown)),
                       time.perf_counter() - t0)

@@ -170,12 +170,12 @@ class CheckpointProbes:
             g, _ = jax.grad(loss_of, has_aux=True)(p.policy, p, model_params, norm, batch, key)
             return grad_stats(g)["std"]
 
-        plain = std(agent._actor_loss, None) if 0 in self.spec.horizons else None
+        plain = std(agent.actor_loss, None) if 0 in self.spec.horizons else None
         out = {}
         for name in self.models:
             for h in self.spec.horizons:
                 out[f"probe_actor_grad_std_{name}_h{h}"] = plain if h == 0 else std(
-                    self.actor_expansion[(name, h)]._actor_loss, params[name])
+                    self.actor_expansion[(name, h)].actor_loss, params[name])
         return out
 
     def actor_gradients(self, agent: Any, agent_state: Any, state: ProbeState, params: dict[str, Any], norm: Any,

@@ -33,7 +33,7 @@ DQN_METRICS = (
 METRIC_COLUMNS = tuple(dict.fromkeys(CONTINUOUS_METRICS + ENSEMBLE_METRICS + DQN_METRICS))
 
 #: Divergence reasons recorded per seed (a parameter cannot turn non-finite without a non-finite
-#: loss or gradient statistic at the same update: ``Train._update``).
+#: loss or gradient statistic at the same update: ``Train.update``).
 DIVERGENCE_REASONS = ("non-finite loss", "non-finite gradient")
 
 

@@ -207,7 +207,7 @@ class Train:
         (:attr:`dimreturn.contracts.Agent.draws_model_keys`; always for a learned model)."""
         return self.model.learned or self.agent.draws_model_keys
 
-    def _update(self, rs: RunnerState, key: jax.Array):
+    def update(self, rs: RunnerState, key: jax.Array):
         """One gradient update with divergence detection: a non-finite seed is recorded.
 
         Detection reads the losses and the gradient statistics (mean, mean |g| and std over all
@@ -274,7 +274,7 @@ class Train:
 
         def update_body(carry, k):
             rs, acc, count = carry
-            rs, metrics, ok = self._update(rs, k)
+            rs, metrics, ok = self.update(rs, k)
             acc = jax.tree_util.tree_map(lambda a, x: a + jnp.where(ok, x, 0.0), acc, metrics)
             return (rs, acc, count + ok), None
 
@@ -332,13 +332,13 @@ class Train:
     # ----- the whole run ---------------------------------------------------------------------
     def start(self, keys: jax.Array) -> RunnerState:
         """All seeds (``keys``: ``[seeds, 2]``) initialised and warmed up."""
-        return self._over_seeds(lambda k: self.warmup(self.init(k)))(keys)
+        return self.over_seeds(lambda k: self.warmup(self.init(k)))(keys)
 
     def advance(self, rs: RunnerState) -> tuple[RunnerState, dict]:
         """One log interval of all seeds; metrics ``{name: [seeds]}``."""
-        return self._over_seeds(self.interval)(rs)
+        return self.over_seeds(self.interval)(rs)
 
-    def _over_seeds(self, f):
+    def over_seeds(self, f):
         """``f`` of one seed, over the leading seed axis of its argument and results: ``vmap``;
         for a single seed, ``f`` itself with the axis taken off and put back, since a ``vmap`` of
         size one batches every operand's layout for nothing (``benchmarks/sac_loop.py`` times both)."""
