@@ -34,10 +34,13 @@ def test_critic_targets_carry_no_gradient(expansion, horizon):
     if expansion != "retrace":
         batch = jax.tree_util.tree_map(lambda x: x[:, 0], batch)
 
-    def tied(critic):  # the critic also appears inside the target
-        return ag.critic_loss(critic, p.replace(target_critic=critic), None, rs.norm, batch, k_t)[0]
+    def with_target(critic):  # the agent's state with this target critic
+        return rs.agent.replace(params=p.replace(target_critic=critic))
 
-    y, _ = ag.critic_target(p.replace(target_critic=p.critic), None, rs.norm, batch, k_t)
+    def tied(critic):  # the critic also appears inside the target
+        return ag.critic_loss(critic, with_target(critic), None, rs.norm, batch, k_t)[0]
+
+    y, _ = ag.critic_target(with_target(p.critic), None, rs.norm, batch, k_t)
     first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if expansion == "retrace" else batch
 
     def constant(critic):
@@ -48,7 +51,7 @@ def test_critic_targets_carry_no_gradient(expansion, horizon):
     leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: jnp.abs(a - b).max(), g_tied, g_const))
     assert max(float(x) for x in leaves) < 1e-6
     # ... and the target does depend on the target critic (so the test above can fail).
-    dy = jax.grad(lambda c: ag.critic_target(p.replace(target_critic=c), None, rs.norm, batch, k_t)[0].sum())(p.critic)
+    dy = jax.grad(lambda c: ag.critic_target(with_target(c), None, rs.norm, batch, k_t)[0].sum())(p.critic)
     assert max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(dy)) > 0
 
 
@@ -61,7 +64,7 @@ def test_ddpg_critic_expansion_target_by_hand(horizon):
     tr, rs = warm(cfg, env)
     ag, p, norm = tr.agent, rs.agent.params, rs.norm
     batch = batch_of(tr, rs, jax.random.PRNGKey(1))
-    y, _ = ag.critic_target(p, None, norm, batch, jax.random.PRNGKey(2))
+    y, _ = ag.critic_target(rs.agent, None, norm, batch, jax.random.PRNGKey(2))
 
     mu = lambda s: jnp.tanh(ag.policy_net.apply(p.target_policy, norm(s)))  # noqa: E731
     gamma = cfg.gamma

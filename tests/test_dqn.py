@@ -118,7 +118,8 @@ def test_retrace_target_on_replay_windows_matches_a_direct_computation():
     tr, rs = warm("breakout", "retrace", H)
     ag, target = tr.agent, rs.agent.target
     w = jax.device_get(rb.sample_windows(rs.replay, jax.random.PRNGKey(1), 64, H + 1))
-    y = np.asarray(ag.critic_target(target, jax.tree_util.tree_map(jnp.asarray, w), jax.random.PRNGKey(0)))
+    y = np.asarray(ag.critic_target(rs.agent, None, rs.norm, jax.tree_util.tree_map(jnp.asarray, w),
+                                    jax.random.PRNGKey(0))[0])
     q_fn = jax.jit(lambda o: ag.q_values(target, o))
     q = lambda o: np.asarray(q_fn(jnp.asarray(o)))  # noqa: E731
     gamma = tr.config.gamma
@@ -162,10 +163,11 @@ def test_oracle_rollout_equals_stepping_the_real_env(env_name):
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
     batch = dict(next_snapshot=jax.vmap(env.snapshot)(stacked), next_obs=stacked.obs,
                  reward=jnp.linspace(0.0, 1.0, B), terminated=jnp.zeros(B, bool).at[B - 1].set(True))
-    params = ag.init(jax.random.PRNGKey(11), env.obs_shape).online  # a Q' with varied greedy actions
+    agent_state = ag.init(jax.random.PRNGKey(11), env.obs_shape)  # a Q' with varied greedy actions
+    params = agent_state.target
     key = jax.random.PRNGKey(9)
-    both = jax.jit(lambda p, bt, k: (ag.oracle_rollouts(p, bt, k), ag.critic_target(p, bt, k)))
-    ro, y = jax.device_get(both(params, batch, key))
+    both = jax.jit(lambda s, bt, k: (ag.oracle_rollouts(s.target, bt, k), ag.critic_target(s, None, None, bt, k)[0]))
+    ro, y = jax.device_get(both(agent_state, batch, key))
 
     start_keys = jax.random.split(jax.random.split(key)[0], B)  # as DynamicsModel.start receives them
     q = jax.jit(lambda o: ag.q_values(params, o))
@@ -193,7 +195,7 @@ def test_oracle_rollout_equals_stepping_the_real_env(env_name):
     assert ro.terminated[B - 1].all() and (ro.rewards[B - 1] == 0).all()
     assert float(y[B - 1]) == pytest.approx(float(batch["reward"][B - 1]))
     # Fresh simulator randomness per key: the game's future differs under another key.
-    other = jax.device_get(both(params, batch, jax.random.PRNGKey(10))[0])
+    other = jax.device_get(both(agent_state, batch, jax.random.PRNGKey(10))[0])
     assert not np.array_equal(other.obs, ro.obs)
 
 

@@ -145,27 +145,36 @@ class ToyAgent:
         del state, norm, obs, key
         return jnp.zeros((self.env.action_size,))
 
-    def critic_target(self, state, model, batch, key):
-        """``[B]`` H-step targets: the replayed transition, then ``H`` model steps of the zero policy."""
+    def policy(self, state, norm):
+        """The zero action, no entropy bonus (evaluation's; behaviour is uniform)."""
+        del state, norm
+        return lambda obs, key: (jnp.zeros((self.env.action_size,)), jnp.zeros(()))
+
+    target_policy = policy
+
+    def critic_target(self, state, model, norm, batch, key):
+        """``[B]`` H-step targets: the replayed transition, then ``H`` model steps of the zero
+        policy; one particle (variance zero)."""
         from dimreturn.estimators import expansion_target
         from dimreturn.models import rollout
 
-        policy = lambda obs, k: (jnp.zeros((self.env.action_size,)), jnp.zeros(()))  # noqa: E731
+        policy = self.target_policy(state, norm)
 
         def one(obs1, r0, d0, k):
             ro = rollout(self.model, model, self.model.start(None, obs1, k), obs1, policy, self.horizon, k, done=d0)
             return expansion_target(r0, d0, ro.rewards, ro.terminated, state["w"] @ ro.obs[-1], self.gamma)
 
         B = batch["reward"].shape[0]
-        return jax.vmap(one)(batch["next_obs"], batch["reward"], batch["terminated"], jax.random.split(key, B))
+        y = jax.vmap(one)(batch["next_obs"], batch["reward"], batch["terminated"], jax.random.split(key, B))
+        return y, jnp.zeros(B)
 
     def update(self, state, model, norm, replay, key, step):
         from dimreturn import replay as rb
 
-        del norm, step
+        del step
         k_batch, k_target = jax.random.split(key)
         batch = rb.sample(replay, k_batch, 16)
-        y = jax.lax.stop_gradient(self.critic_target(state, model, batch, k_target))
+        y = jax.lax.stop_gradient(self.critic_target(state, model, norm, batch, k_target)[0])
         loss, g = jax.value_and_grad(lambda w: jnp.mean(jnp.square(batch["obs"] @ w - y)))(state["w"])
         return {"w": state["w"] - self.lr * g}, {"critic_loss": loss, "critic_grad_mean": g.mean(),
                                                  "target_mean": y.mean()}

@@ -48,8 +48,7 @@ class ContinuousAgent:
 
     Public helpers of the targets and objectives (the Q3, probe and appendix-A analyses and
     the tests use them): :meth:`dist`, :meth:`target_action`, :meth:`policy_action`,
-    :meth:`value`, :meth:`critic_target`, :meth:`retrace_target`, :meth:`critic_loss`,
-    :meth:`actor_loss`.
+    :meth:`value`, :meth:`retrace_target`, :meth:`critic_loss`, :meth:`actor_loss`.
     """
 
     draws_model_keys = True
@@ -151,6 +150,14 @@ class ContinuousAgent:
             return self.target_action(params, nobs, key)
         return jnp.tanh(self.policy_net.apply(params.policy, nobs)), jnp.zeros(nobs.shape[:-1])
 
+    def policy(self, state: AgentState, norm: Normalizer):
+        """:meth:`policy_action` as a rollout takes it (:meth:`dimreturn.contracts.Agent.policy`)."""
+        return lambda obs, key: self.policy_action(state.params, norm(obs), key)
+
+    def target_policy(self, state: AgentState, norm: Normalizer):
+        """:meth:`target_action` as a rollout takes it (:meth:`dimreturn.contracts.Agent.target_policy`)."""
+        return lambda obs, key: self.target_action(state.params, norm(obs), key)
+
     def value(self, params: Params, critic: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
         """``V(s) = min_i Q_i(s, a) - alpha log pi(a|s)``, one action sample (``eq:n_step_q``)."""
         nobs = norm(obs)
@@ -158,8 +165,10 @@ class ContinuousAgent:
         return self.critic_net.apply(critic, nobs, a).min(-1) + ent
 
     # ----- critic targets -----------------------------------------------------------------
-    def critic_target(self, params: Params, model: Any, norm: Normalizer, batch: Any, key: jax.Array):
-        """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance."""
+    def critic_target(self, state: AgentState, model: Any, norm: Normalizer, batch: Any, key: jax.Array):
+        """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance
+        (:meth:`dimreturn.contracts.Agent.critic_target`)."""
+        params = state.params
         B = batch["reward"].shape[0]
         if self.expansion == "retrace":
             return self.retrace_target(params, norm, batch, key), jnp.zeros(B)
@@ -173,7 +182,7 @@ class ContinuousAgent:
         k_start, k_roll = jax.random.split(key)
         starts = jax.vmap(self.model.start)(batch.get("next_snapshot"), batch["next_obs"],
                                             jax.random.split(k_start, B))
-        policy = lambda obs, k: self.target_action(params, norm(obs), k)  # noqa: E731
+        policy = self.target_policy(state, norm)
 
         def one(start, obs0, r0, d0, k):
             def particle(kp):
@@ -210,13 +219,13 @@ class ContinuousAgent:
         return jax.vmap(estimators.retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
             w["reward"], q, v, traces, w["terminated"], w["truncated"], self.gamma, self.hp.retrace_lambda)
 
-    def critic_loss(self, critic: Any, params: Params, model: Any, norm: Normalizer, batch: Any,
+    def critic_loss(self, critic: Any, state: AgentState, model: Any, norm: Normalizer, batch: Any,
                     key: jax.Array):
         """``0.5 E[(Q_i(s, a) - y)^2]`` over both heads of ``critic``, ``y`` the
-        :meth:`critic_target` of ``params`` (carrying no gradient): ``eq:max_ent_critic_loss``,
+        :meth:`critic_target` of ``state`` (carrying no gradient): ``eq:max_ent_critic_loss``,
         ``eq:h_step_critic_loss`` of arXiv 2412.20537, or Retrace's. Returns the loss and ``(y,
         particle variance)``."""
-        y, pvar = jax.lax.stop_gradient(self.critic_target(params, model, norm, batch, key))
+        y, pvar = jax.lax.stop_gradient(self.critic_target(state, model, norm, batch, key))
         first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if self.expansion == "retrace" else batch
         q = self.critic_net.apply(critic, norm(first["obs"]), first["action"])
         return 0.5 * jnp.mean(jnp.square(q - y[:, None])), (y, pvar)
@@ -297,7 +306,7 @@ class ContinuousAgent:
         # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss.
         target_in = windows if self.expansion == "retrace" else batch
         (critic_loss, (y, pvar)), cg = jax.value_and_grad(self.critic_loss, has_aux=True)(
-            p.critic, p, model, norm, target_in, k_target)
+            p.critic, state, model, norm, target_in, k_target)
 
         # Actor, eq:max_ent_actor_loss / eq:h_step_actor_loss.
         (actor_loss, logp), ag = jax.value_and_grad(self.actor_loss, has_aux=True)(

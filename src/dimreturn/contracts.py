@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Protocol
+from typing import Any, Callable, Mapping, Protocol
 
 import jax
 
@@ -122,5 +122,29 @@ class Agent(Protocol):
         """One gradient update on a sampled minibatch: the new state and its metrics (losses
         named ``*_loss`` and gradient statistics ``*_grad_*``, which divergence detection reads)."""
 
-    def critic_target(self, *args: Any) -> Any:
-        """The stop-gradient targets of the replayed ``(s_0, a_0)`` (arguments per agent family)."""
+    def critic_target(self, state: Any, model: Any, norm: Normalizer, batch: Mapping[str, jax.Array],
+                      key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The stop-gradient targets ``y [B]`` of the replayed ``(s_0, a_0)`` that the critic is
+        regressed on (arXiv 2412.20537: critic expansion's H-step target ``eq:h_step_critic_loss``,
+        Retrace's ``eq:n_step_retrace``, or at ``H = 0`` the one-step target of
+        ``eq:max_ent_critic_loss``), and their variance over the model's particles ``[B]`` (zero
+        where one particle is drawn).
+
+        ``batch``: replay rows ``[B]``, or windows ``[B, window]`` where :attr:`window` > 1
+        (Retrace); ``model``: the dynamics model's parameters, as in :meth:`update`."""
+
+    def policy(self, state: Any, norm: Normalizer) -> RolloutPolicy:
+        """The current policy without exploration noise, as a rollout takes it
+        (``obs, key -> (action, entropy bonus)``; :func:`dimreturn.models.rollout`): SAC a sample
+        of its policy with ``-alpha log pi(a|s)``, DDPG its online mean, DQN the greedy action
+        of its online network (bonus zero without an entropy term)."""
+
+    def target_policy(self, state: Any, norm: Normalizer) -> RolloutPolicy:
+        """The policy whose value the critic targets estimate, as a rollout takes it: the one
+        that the critic-expansion rollouts of :meth:`critic_target` follow (SAC its policy with
+        the entropy bonus, DDPG its target policy, DQN greedy in its target network)."""
+
+
+#: ``policy(obs, key) -> (action, entropy bonus -alpha log pi(a|obs))``: a policy as the rollouts
+#: of value expansion (:func:`dimreturn.models.rollout`) and the analyses take it.
+RolloutPolicy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]

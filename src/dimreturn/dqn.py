@@ -226,6 +226,18 @@ class DQNAgent:
             return jnp.argmax(self.q_values(params, obs), -1).astype(jnp.int32), jnp.zeros(())
         return policy
 
+    def policy(self, state: DQNState, norm: Normalizer):
+        """Greedy in the online network (:meth:`dimreturn.contracts.Agent.policy`; observations
+        unnormalised, as everywhere in DQN)."""
+        del norm
+        return self.greedy_policy(state.online)
+
+    def target_policy(self, state: DQNState, norm: Normalizer):
+        """Greedy in the target network, which every target follows
+        (:meth:`dimreturn.contracts.Agent.target_policy`)."""
+        del norm
+        return self.greedy_policy(state.target)
+
     def oracle_rollouts(self, target: Any, batch: Any, key: jax.Array):
         """``H`` oracle steps of the greedy policy from each replayed real next state ``s_1``
         (restored from its snapshot with fresh simulator randomness; frozen if ``s_1`` is terminal)."""
@@ -237,22 +249,30 @@ class DQNAgent:
         return jax.vmap(lambda s, o, d, k: rollout(self.model, None, s, o, policy, self.horizon, k, done=d))(
             starts, batch["next_obs"], batch["terminated"], jax.random.split(k_roll, B))
 
-    def critic_target(self, target: Any, batch: Any, key: jax.Array) -> jax.Array:
-        """Stop-gradient targets ``[B]`` of the replayed ``(s_0, a_0)`` (windows ``[B, H+1]`` for Retrace)."""
+    def critic_target(self, state: DQNState, model: Any, norm: Normalizer, batch: Any, key: jax.Array
+                      ) -> tuple[jax.Array, jax.Array]:
+        """Stop-gradient targets ``[B]`` of the replayed ``(s_0, a_0)`` (windows ``[B, H+1]`` for
+        Retrace) from the target network ``state.target``, and their particle variance: zero, one
+        rollout per target (:meth:`dimreturn.contracts.Agent.critic_target`). ``model``, ``norm``:
+        unused (the oracle has no parameters; observations are fed as they are)."""
+        del model, norm
+        target = state.target
+        B = batch["reward"].shape[0]
         if self.expansion == "retrace":
             q_next = self.q_values(target, batch["next_obs"])  # [B, H+1, A]
-            return jax.vmap(greedy_retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
+            y = jax.vmap(greedy_retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
                 batch["reward"], batch["action"], batch["log_prob"], q_next, batch["terminated"],
                 batch["truncated"], self.gamma, self.hp.retrace_lambda)
-        B = batch["reward"].shape[0]
+            return y, jnp.zeros(B)
         if self.expansion == "critic":
             ro = self.oracle_rollouts(target, batch, key)
             rewards, ended, last_obs = ro.rewards, ro.terminated, ro.obs[:, -1]
         else:  # plain DQN: no model steps
             rewards, ended, last_obs = jnp.zeros((B, 0)), jnp.zeros((B, 0), bool), batch["next_obs"]
         v_last = self.q_values(target, last_obs).max(-1)  # V(s_{H+1}) = max_a Q'(s_{H+1}, a)
-        return jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None))(
+        y = jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None))(
             batch["reward"], batch["terminated"], rewards, ended, v_last, self.gamma)
+        return y, jnp.zeros(B)
 
     def _loss(self, online: Any, first: Any, y: jax.Array):
         q = jnp.take_along_axis(self.q_values(online, first["obs"]), first["action"][:, None], -1)[:, 0]
@@ -263,12 +283,11 @@ class DQNAgent:
                step: jax.Array):
         """One minibatch TD update (one per collected frame), then the hard target copy if due.
         ``model``: the model's parameters (``None``: the oracle needs none)."""
-        del model, norm
         k_batch, k_target = jax.random.split(key)
         windows = rb.sample_windows(replay, k_batch, self.config.batch_size, self.window)
         first = jax.tree_util.tree_map(lambda x: x[:, 0], windows)
         batch = windows if self.expansion == "retrace" else first
-        y = jax.lax.stop_gradient(self.critic_target(state.target, batch, k_target))
+        y = jax.lax.stop_gradient(self.critic_target(state, model, norm, batch, k_target)[0])
         (loss, q), grads = jax.value_and_grad(self._loss, has_aux=True)(state.online, first, y)
         upd, opt = self.tx.update(grads, state.opt, state.online)
         online = optax.apply_updates(state.online, upd)

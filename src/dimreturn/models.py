@@ -10,18 +10,15 @@ dynamics (and differentiable: actor expansion back-propagates through the physic
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from dimreturn.config import Config
-from dimreturn.contracts import DynamicsModel, Schedule
+from dimreturn.contracts import DynamicsModel, RolloutPolicy, Schedule
 from dimreturn.envs.base import Env, tree_where
-
-# policy(obs, key) -> (action given to the model, entropy bonus -alpha log pi(a|obs))
-RolloutPolicy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
 #: ``jax.named_scope`` of each model step in :func:`rollout`: it names those operations in the
 #: jaxpr (metadata only, the computation is the same), so that :mod:`dimreturn.flops` can count

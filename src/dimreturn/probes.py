@@ -198,8 +198,7 @@ class CheckpointProbes:
         max_h = max(spec.horizons)
         names = list(self.models)
 
-        def policy(obs, k):  # the policy that critic targets evaluate (DDPG: the target policy)
-            return agent.target_action(p, norm(obs), k)
+        policy = agent.target_policy(agent_state, norm)  # the policy that critic targets evaluate
 
         def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
             return agent.value(p, p.target_critic, norm, obs, k)

@@ -81,10 +81,7 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
     params = agent_state.params
     max_h = max(spec.horizons)
 
-    def policy(obs, k):
-        a, ent = agent.target_action(params, norm(obs), k) if agent.sac else (
-            jnp.tanh(agent.policy_net.apply(params.policy, norm(obs))), jnp.zeros(()))
-        return a, ent
+    policy = agent.policy(agent_state, norm)  # the current policy (DDPG: its online mean)
 
     def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
         return agent.value(params, params.target_critic, norm, obs, k)
