@@ -22,6 +22,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -43,13 +44,6 @@ COMPARE_BUDGETS = {"inverted_pendulum": "paper", "cartpole_swingup": "quick"}
 MODEL_COLUMNS = ["model_loss", "model_nll", "model_mse"] + [f"compounding_error_h{h}" for h in COMPOUNDING_HORIZONS]
 
 
-def _with_model(train: Train, model: Ensemble) -> Train:
-    """Swap the learned model of a built program (the agent holds the same object)."""
-    train.model = model
-    train.agent.model = model
-    return train
-
-
 def _run(train: Train) -> tuple[pd.DataFrame, float, float]:
     res = train.run(progress=False)
     if res.diverged:
@@ -63,8 +57,7 @@ def schedule(args) -> dict:
                  seeds=args.seeds, total_steps=args.steps, num_evals=args.evals, eval_envs=args.eval_envs)
     out = {"config": cfg.to_dict(), "variants": {}}
     for name, overrides in (("ours", {}), ("authors", {"epochs_per_step": 1.0})):
-        tr = Train(cfg)
-        _with_model(tr, Ensemble(cfg, tr.env, tr.schedule, **overrides))
+        tr = Train(cfg, make_model=functools.partial(Ensemble, **overrides))  # the ensemble with these settings
         t0 = time.perf_counter()
         table, compile_s, run_s = _run(tr)
         n_updates = _model_updates(tr, cfg)

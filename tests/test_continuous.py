@@ -1,5 +1,7 @@
 """SAC/DDPG targets and objectives against independent computations on a toy linear system."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,7 @@ import pytest
 
 from dimreturn import replay as rb
 from dimreturn.config import Config
+from dimreturn.factories import make_agent
 from dimreturn.train import SEED_AXIS, Train
 from toy import LinearEnv
 
@@ -109,11 +112,12 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
 
 
 class PoisonedAgent:
-    """Wraps an agent: from step ``at`` on, seed 0's ``metric`` (default its critic loss) is
-    NaN, and so is every parameter its update returns (an injected divergence)."""
+    """Wraps the agent that the config names: from step ``at`` on, seed 0's ``metric`` (default
+    its critic loss) is NaN, and so is every parameter its update returns (an injected
+    divergence). Its constructor is an agent factory (``functools.partial`` sets ``at``)."""
 
-    def __init__(self, inner, at, metric="critic_loss"):
-        self.inner, self.at, self.metric = inner, at, metric
+    def __init__(self, config, env, model, at, metric="critic_loss"):
+        self.inner, self.at, self.metric = make_agent(config, env, model), at, metric
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -128,9 +132,8 @@ class PoisonedAgent:
 
 def test_divergence_terminates_only_that_seed():
     cfg = Config("inverted_pendulum", agent="sac", budget="smoke", num_evals=4, total_steps=32 + 64)
-    tr = Train(cfg, env=LinearEnv())
     at = 48
-    tr.agent = PoisonedAgent(tr.agent, at)
+    tr = Train(cfg, env=LinearEnv(), make_agent=functools.partial(PoisonedAgent, at=at))
     res = tr.run(progress=False)
     fate = {s.seed: s for s in res.seeds}
     assert fate[0].status == "diverged" and fate[0].reason == "non-finite loss" and fate[0].terminated_at == at
@@ -147,9 +150,8 @@ def test_a_diverged_seed_gets_back_the_agent_it_had_at_the_start_of_that_interva
     seed 0 has the finite agent of that interval's start at every interval's end after it,
     while seed 1 trains on."""
     cfg = Config("inverted_pendulum", agent="sac", budget="smoke", num_evals=4, total_steps=32 + 64)
-    tr = Train(cfg, env=LinearEnv())
     # Warm-up 32 transitions, then intervals of 16: the first interval's updates are at 33..48.
-    tr.agent = PoisonedAgent(tr.agent, at, metric="actor_grad_std")
+    tr = Train(cfg, env=LinearEnv(), make_agent=functools.partial(PoisonedAgent, at=at, metric="actor_grad_std"))
     keys = tr.keys()
     start, advance = tr.compile(keys)
     rs = start(keys)

@@ -1,26 +1,95 @@
 """The agent and model contracts (:mod:`dimreturn.contracts`): a toy agent and a toy learned
-model, written against the protocols alone, go through :class:`~dimreturn.train.Train`."""
+model, written against the protocols alone and built by their factories, go through
+:class:`~dimreturn.train.Train`; every agent and model implements its protocol with the
+protocol's signatures, and is made by the factory that the config names."""
 
 from __future__ import annotations
+
+import dataclasses
+import functools
+import inspect
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dimreturn import replay as rb
 from dimreturn.config import Config
-from dimreturn.contracts import SNAPSHOT_FIELDS
+from dimreturn.contracts import SNAPSHOT_FIELDS, Agent, DynamicsModel, schedule
+from dimreturn.continuous import ContinuousAgent
+from dimreturn.dqn import DQNAgent
+from dimreturn.ensemble import Ensemble
+from dimreturn.factories import AGENTS, MODELS, make_agent, make_model
+from dimreturn.models import NoModel, Oracle
 from dimreturn.train import Train
 from toy import LinearEnv, ToyAgent, ToyModel
+
+
+def _methods(protocol) -> dict[str, inspect.Signature]:
+    """The protocol's methods and their signatures (``self`` and the return annotation aside)."""
+    own = {name for name in vars(protocol) if not name.startswith("_") and callable(vars(protocol)[name])}
+    return {name: inspect.signature(vars(protocol)[name]) for name in own}
+
+
+def _parameters(signature: inspect.Signature) -> list[str]:
+    return [p.name for p in signature.parameters.values() if p.name != "self"]
+
+
+@pytest.mark.parametrize("cls, protocol", [(ContinuousAgent, Agent), (DQNAgent, Agent), (ToyAgent, Agent),
+                                           (NoModel, DynamicsModel), (Oracle, DynamicsModel),
+                                           (Ensemble, DynamicsModel), (ToyModel, DynamicsModel)])
+def test_every_agent_and_model_implements_its_protocol_with_its_signatures(cls, protocol):
+    """Each method of the protocol, with the protocol's parameters in its order: a caller that
+    reads the contract (the loop, the analyses) can call any implementation."""
+    methods = _methods(protocol)
+    assert len(methods) >= 5 and ("critic_target" in methods or protocol is DynamicsModel)
+    for name, signature in methods.items():
+        assert _parameters(inspect.signature(getattr(cls, name))) == _parameters(signature), (cls.__name__, name)
+
+
+@pytest.mark.parametrize("config", [
+    Config("inverted_pendulum", agent="sac", budget="smoke"),
+    Config("inverted_pendulum", agent="ddpg", expansion="critic", horizon=3, budget="smoke"),
+    Config("inverted_pendulum", agent="sac", expansion="critic", horizon=3, model="ensemble", budget="smoke"),
+    Config("breakout", agent="dqn", expansion="critic", horizon=3, budget="smoke"),
+])
+def test_the_config_names_the_factories_of_its_agent_and_model(config):
+    """One kind of factory: ``Train`` builds the agent and model that
+    :data:`dimreturn.factories.AGENTS` and :data:`~dimreturn.factories.MODELS` name for the
+    config, the agent holding the run's model."""
+    tr = Train(config)
+    assert type(tr.model) is {None: NoModel, "oracle": Oracle, "ensemble": Ensemble}[config.model]
+    assert type(tr.agent) is (DQNAgent if config.agent == "dqn" else ContinuousAgent)
+    assert tr.agent.model is tr.model and tr.agent.env is tr.env
+    for obj, protocol in ((tr.agent, Agent), (tr.model, DynamicsModel)):  # the declared attributes
+        assert all(hasattr(obj, name) for name in protocol.__annotations__), type(obj).__name__
+    built = make_model(config, tr.env, tr.schedule)
+    assert type(built) is type(tr.model) and type(make_agent(config, tr.env, built)) is type(tr.agent)
+    assert set(AGENTS.values()) == {ContinuousAgent, DQNAgent} and MODELS["ensemble"] is Ensemble
+
+
+def test_a_train_is_fixed_at_construction():
+    """Env, schedule, model and agent come through the constructor; replacing one afterwards
+    raises (the jitted update, the programs and the agent's model would disagree with it)."""
+    env = LinearEnv()
+    cfg = Config("inverted_pendulum", agent="sac", budget="smoke")
+    cut = dataclasses.replace(schedule(cfg), steps_per_interval=4)
+    tr = Train(cfg, env=env, schedule=cut)
+    assert tr.env is env and tr.schedule == cut and tr.agent.model is tr.model
+    for name, value in [("schedule", schedule(cfg)), ("env", LinearEnv()), ("model", tr.model),
+                        ("agent", tr.agent), ("something_new", 1)]:
+        with pytest.raises(AttributeError, match="fixed at construction"):
+            setattr(tr, name, value)
+    assert tr.schedule == cut and tr.env is env
 
 
 def test_a_toy_agent_and_model_go_through_the_loop():
     env = LinearEnv(limit=float("inf"), episode_steps=12)
     cfg = Config("inverted_pendulum", agent="sac", budget="smoke", seeds=2, num_envs=2, num_evals=3,
                  total_steps=32 + 3 * 16)
-    tr = Train(cfg, env=env)
-    tr.model = ToyModel(env)
-    tr.agent = ToyAgent(env, tr.model, horizon=2)
+    tr = Train(cfg, env=env, make_model=ToyModel, make_agent=functools.partial(ToyAgent, horizon=2))
+    assert isinstance(tr.model, ToyModel) and isinstance(tr.agent, ToyAgent) and tr.agent.model is tr.model
     # The replay keeps what the agent and the model ask for, and nothing else.
     assert tr.replay_fields == {"snapshot": True, "next_snapshot": False}
     assert set(SNAPSHOT_FIELDS) == set(tr.replay_fields)

@@ -66,13 +66,16 @@ class ToyModel:
     """A learned linear model ``s' = W [s, a]`` behind :class:`dimreturn.contracts.DynamicsModel`,
     trained by one gradient step at pretraining and at each fit. Its parameters count the fits
     and mark the pretraining, its optimiser state counts the gradient steps, and it asks the
-    replay to keep the snapshot of ``s`` (``replay_fields``): a test sees every lifecycle call."""
+    replay to keep the snapshot of ``s`` (``replay_fields``): a test sees every lifecycle call.
+    Its constructor is a :data:`dimreturn.contracts.ModelFactory` (of the config and schedule it
+    reads nothing)."""
 
     needs_snapshots = False
     learned = True
     replay_fields = {"snapshot": True}
 
-    def __init__(self, env: LinearEnv, lr: float = 0.05, batch: int = 16):
+    def __init__(self, config, env: LinearEnv, schedule, lr: float = 0.05, batch: int = 16):
+        del config, schedule
         self.env, self.lr, self.batch = env, lr, batch
 
     def init(self, key, obs_shape, action_size):
@@ -119,13 +122,16 @@ class ToyModel:
 class ToyAgent:
     """A linear critic ``Q(s) = w . s`` behind :class:`dimreturn.contracts.Agent`: uniform
     behaviour, the zero action in evaluation, and one TD step per update toward the H-step
-    target through the model (:func:`dimreturn.estimators.expansion_target`)."""
+    target through the model (:func:`dimreturn.estimators.expansion_target`). Its constructor is
+    a :data:`dimreturn.contracts.AgentFactory` (``functools.partial`` sets the rest); of the
+    config it reads nothing."""
 
     replay_fields = {"next_snapshot": False}
     window = 1
     draws_model_keys = False
 
-    def __init__(self, env: LinearEnv, model, horizon: int = 2, gamma: float = 0.9, lr: float = 0.01):
+    def __init__(self, config, env: LinearEnv, model, horizon: int = 2, gamma: float = 0.9, lr: float = 0.01):
+        del config
         self.env, self.model, self.horizon, self.gamma, self.lr = env, model, horizon, gamma, lr
 
     def init(self, key, obs_shape):

@@ -46,9 +46,10 @@ class ContinuousAgent:
     """SAC (``config.agent == 'sac'``) or DDPG (``'ddpg'``) with the configured expansion: an
     :class:`~dimreturn.contracts.Agent`.
 
-    Public helpers of the targets and objectives (the Q3, probe and appendix-A analyses and
-    the tests use them): :meth:`dist`, :meth:`target_action`, :meth:`policy_action`,
-    :meth:`value`, :meth:`retrace_target`, :meth:`critic_loss`, :meth:`actor_loss`.
+    Its constructor is an :data:`~dimreturn.contracts.AgentFactory`. Public helpers of the
+    targets and objectives (the Q3, probe and appendix-A analyses and the tests use them):
+    :meth:`dist`, :meth:`target_action`, :meth:`policy_action`, :meth:`value`,
+    :meth:`retrace_target`, :meth:`critic_loss`, :meth:`actor_loss`.
     """
 
     draws_model_keys = True

@@ -11,6 +11,12 @@ The replay row is declared once, by :meth:`dimreturn.train.Train.row`: the trans
 agent's ``extras`` of the action, and the simulator snapshots that the agent's targets, the
 model's metrics or the Q3 analysis restart the simulator from (:data:`SNAPSHOT_FIELDS`, each
 asked for through ``replay_fields``).
+
+Agents and models are made by one kind of factory: an :data:`AgentFactory` ``(config, env,
+model)`` and a :data:`ModelFactory` ``(config, env, schedule)``. Those that a config names are
+in :mod:`dimreturn.factories`; a :class:`~dimreturn.train.Train` may be given others in its
+constructor (a test's toy agent, a benchmark's model variant), and never has its agent or model
+replaced after it is built.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from typing import Any, Callable, Mapping, Protocol
 import jax
 
 from dimreturn.config import Config
+from dimreturn.envs.base import Env
 from dimreturn.networks import Normalizer
 from dimreturn.replay import Replay
 
@@ -148,3 +155,9 @@ class Agent(Protocol):
 #: ``policy(obs, key) -> (action, entropy bonus -alpha log pi(a|obs))``: a policy as the rollouts
 #: of value expansion (:func:`dimreturn.models.rollout`) and the analyses take it.
 RolloutPolicy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+
+#: Builds the agent of a run: ``(config, env, model) -> Agent``; ``model`` the run's dynamics
+#: model, whose rollouts the agent's targets or objective read. An agent class is one.
+AgentFactory = Callable[[Config, Env, DynamicsModel], Agent]
+#: Builds the dynamics model of a run: ``(config, env, schedule) -> DynamicsModel``.
+ModelFactory = Callable[[Config, Env, Schedule], DynamicsModel]

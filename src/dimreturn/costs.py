@@ -149,13 +149,15 @@ def measure(config: Config, segments: int = SEGMENTS) -> Probe:
 
     import jax
 
+    from dimreturn.contracts import schedule
     from dimreturn.train import Train
 
     machine = _machine()
-    train = Train(config)
-    real = train.schedule
+    real = schedule(config)
+    # The loop of the run, its intervals cut to segments (the warm-up, which the model's
+    # hold-out is sized by, stays the run's).
     steps = min(real.steps_per_interval, SEGMENT_STEPS[config.preset.family])
-    train.schedule = dataclasses.replace(real, steps_per_interval=steps)
+    train = Train(config, schedule=dataclasses.replace(real, steps_per_interval=steps))
     keys = train.keys()
     with _Clock() as compiled:
         start, advance = train.compile(keys)

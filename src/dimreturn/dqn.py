@@ -158,7 +158,7 @@ class DQNState:
 
 class DQNAgent:
     """DQN with ``config.expansion`` in ``none`` (H = 0), ``critic`` (oracle) or ``retrace``: an
-    :class:`~dimreturn.contracts.Agent`."""
+    :class:`~dimreturn.contracts.Agent`; its constructor is an :data:`~dimreturn.contracts.AgentFactory`."""
 
     draws_model_keys = False
 

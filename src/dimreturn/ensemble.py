@@ -129,7 +129,8 @@ class Ensemble:
     """The learned model behind the :class:`~dimreturn.contracts.DynamicsModel` protocol: its
     rollout step and its lifecycle (init, pretrain, fit, metrics), which the loop calls.
 
-    ``schedule``: the loop's (:func:`dimreturn.contracts.schedule` of ``config`` by default).
+    The constructor is a :data:`~dimreturn.contracts.ModelFactory`. ``schedule``: the loop's
+    (:func:`dimreturn.contracts.schedule` of ``config`` by default; only its warm-up is read).
     ``overrides`` replace fields of ``config.ensemble``, e.g. the
     authors' schedule in the benchmark: ``Ensemble(config, env, epochs_per_step=1.0)``.
     """
@@ -138,10 +139,6 @@ class Ensemble:
     learned = True
     #: The held-out compounding error restarts the simulator from the start's snapshot.
     replay_fields = {"snapshot": True}
-
-    @classmethod
-    def for_run(cls, config: Config, env: Env, schedule: Schedule) -> "Ensemble":
-        return cls(config, env, schedule)
 
     def __init__(self, config: Config, env: Env, schedule: Schedule | None = None, **overrides: Any):
         hp = config.ensemble or EnsembleHyper()

@@ -1,5 +1,4 @@
-"""The dynamics models that do not learn, the model registry, and the one rollout that every
-expansion uses.
+"""The dynamics models that do not learn and the one rollout that every expansion uses.
 
 A model (:class:`~dimreturn.contracts.DynamicsModel`) turns a replay entry into a rollout
 state (:meth:`start`) and steps it (:meth:`step`), returning the next state, observation, reward and termination. The
@@ -37,6 +36,7 @@ class Unlearned:
 
     @classmethod
     def for_run(cls, config: Config, env: Env, schedule: Schedule) -> "Unlearned":
+        """The model of a run (a :data:`~dimreturn.contracts.ModelFactory`): it needs the env alone."""
         del config, schedule
         return cls(env)
 
@@ -84,20 +84,6 @@ class Oracle(Unlearned):
         del params, key
         nxt = self.env.step(state, action)
         return nxt, nxt.obs, nxt.reward, nxt.terminated
-
-
-#: ``config.model`` -> ``module:class`` of its :class:`DynamicsModel`, built by :func:`make`.
-#: Imported when used (the ensemble pulls in its networks and optimiser).
-MODELS = {None: "dimreturn.models:NoModel", "oracle": "dimreturn.models:Oracle",
-          "ensemble": "dimreturn.ensemble:Ensemble"}
-
-
-def make(config: Config, env: Env, schedule: Schedule) -> DynamicsModel:
-    """The model that ``config.model`` names, for a run of ``config`` on ``env`` (``cls.for_run``)."""
-    import importlib
-
-    module, name = MODELS[config.model].split(":")
-    return getattr(importlib.import_module(module), name).for_run(config, env, schedule)
 
 
 @struct.dataclass

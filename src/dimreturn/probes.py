@@ -65,6 +65,7 @@ from dimreturn.config import Config
 from dimreturn.contracts import Schedule
 from dimreturn.envs.base import Env
 from dimreturn.estimators import expansion_target
+from dimreturn.factories import make_agent, make_model
 from dimreturn.models import Oracle, rollout
 from dimreturn.networks import RunningMoments
 from dimreturn.target_analysis import first_step, mean_over_samples, monte_carlo
@@ -94,19 +95,22 @@ class CheckpointProbes:
     """The probes of ``config.probes`` (:class:`dimreturn.config.Probes`) for a run of ``config`` on ``env``."""
 
     def __init__(self, config: Config, env: Env, schedule: Schedule):
-        from dimreturn.continuous import ContinuousAgent
-        from dimreturn.ensemble import Ensemble
-
         self.spec = spec = config.probes
         self.gamma = config.gamma
         self.batch_size = config.batch_size
         self.oracle = Oracle(env)
         self.models = {}
         for name in spec.models:
-            self.models[name] = self.oracle if name == "oracle" else Ensemble(
-                _variant(config, "critic", 1, "ensemble"), env, schedule, pretrain_steps=spec.fit_steps)
+            if name == "oracle":
+                self.models[name] = self.oracle
+                continue
+            # A CE (NN) run's ensemble, whose pretraining is the fit at each checkpoint.
+            variant = _variant(config, "critic", 1, "ensemble")
+            variant = dataclasses.replace(variant, ensemble=dataclasses.replace(variant.ensemble,
+                                                                                pretrain_steps=spec.fit_steps))
+            self.models[name] = make_model(variant, env, schedule)
         # Actor expansion at every H > 0 through every model; H = 0 is the run's agent's own loss.
-        self.actor_expansion = {(name, h): ContinuousAgent(_variant(config, "actor", h, name), env, model)
+        self.actor_expansion = {(name, h): make_agent(_variant(config, "actor", h, name), env, model)
                                 for name, model in self.models.items() for h in spec.horizons if h > 0}
 
     @property

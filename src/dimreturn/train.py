@@ -26,10 +26,12 @@ import numpy as np
 import pandas as pd
 from flax import struct
 
-from dimreturn import envs, models, replay as rb
+from dimreturn import envs, replay as rb
 from dimreturn.checkpoint import Checkpoint
 from dimreturn.config import Config
-from dimreturn.contracts import SNAPSHOT_FIELDS, Agent, DynamicsModel, Schedule, schedule
+from dimreturn.contracts import SNAPSHOT_FIELDS, Agent, AgentFactory, DynamicsModel, ModelFactory, Schedule
+from dimreturn.contracts import schedule as loop_schedule
+from dimreturn.factories import make_agent, make_model
 from dimreturn.envs.base import Env, EnvState, tree_where
 from dimreturn.models import Oracle
 from dimreturn.networks import Normalizer
@@ -59,43 +61,41 @@ class RunnerState:
     probe: Any = None  # the probes' state (dimreturn.probes.ProbeState), None without probes
 
 
-def make_agent(config: Config, env: Env, model: DynamicsModel) -> Agent:
-    if config.agent == "dqn":
-        from dimreturn.dqn import DQNAgent
-
-        return DQNAgent(config, env, model)
-    from dimreturn.continuous import ContinuousAgent
-
-    return ContinuousAgent(config, env, model)
-
-
 class Train:
-    """The compiled training program of one config (all its seeds)."""
+    """The compiled training program of one config (all its seeds).
 
-    def __init__(self, config: Config, env: Env | None = None):
+    Everything static is given to or built by the constructor and stays as built: ``env``
+    (default the config's), ``schedule`` (default :func:`~dimreturn.contracts.schedule` of the
+    config), the model that ``make_model(config, env, schedule)`` builds and the agent that
+    ``make_agent(config, env, model)`` builds (defaults: those the config names,
+    :func:`dimreturn.factories.make_model` and :func:`~dimreturn.factories.make_agent`). An
+    attribute set after construction raises: the compiled programs, the agent's jitted update
+    and the agent's own reference to the model would no longer agree with it.
+    """
+
+    def __init__(self, config: Config, env: Env | None = None, schedule: Schedule | None = None,
+                 make_model: ModelFactory = make_model, make_agent: AgentFactory = make_agent):
         self.config = config
         self.env = env or envs.make(config.env, action_repeat=config.action_repeat,
                                     episode_length=config.episode_length)
-        self.schedule: Schedule = schedule(config)
-        self.model: DynamicsModel = models.make(config, self.env, self.schedule)
-        self.agent = make_agent(config, self.env, self.model)
+        self.schedule: Schedule = loop_schedule(config) if schedule is None else schedule
+        self.model: DynamicsModel = make_model(config, self.env, self.schedule)
+        self.agent: Agent = make_agent(config, self.env, self.model)
+        # The agent's update jitted, so that the trace is cached: the metric template and the
+        # update loop share one trace of the update (XLA inlines the call).
+        self._agent_update = jax.jit(self.agent.update)
         self.capacity = max(1, config.max_replay // config.num_envs)
         self.probes = None
         if config.probes is not None:
             from dimreturn.probes import CheckpointProbes
 
             self.probes = CheckpointProbes(config, self.env, self.schedule)
+        self._built = True
 
-    @property
-    def agent(self) -> Agent:
-        return self._agent
-
-    @agent.setter
-    def agent(self, agent) -> None:
-        # Its update jitted, so that the trace is cached: the metric template and the update loop
-        # share one trace of the update (XLA inlines the call). Set anew when the agent is replaced.
-        self._agent = agent
-        self._agent_update = jax.jit(agent.update)
+    def __setattr__(self, name: str, value: Any) -> None:
+        if getattr(self, "_built", False):
+            raise AttributeError(f"Train.{name} is fixed at construction: give it to Train(...) instead")
+        object.__setattr__(self, name, value)
 
     # ----- pieces of one seed ---------------------------------------------------------------
     @property
