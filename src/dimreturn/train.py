@@ -26,11 +26,11 @@ import numpy as np
 import pandas as pd
 from flax import struct
 
-from dimreturn import envs, replay as rb
+from dimreturn import contracts, envs, replay as rb
 from dimreturn.checkpoint import Checkpoint
 from dimreturn.config import Config
 from dimreturn.contracts import SNAPSHOT_FIELDS, Agent, AgentFactory, DynamicsModel, ModelFactory, Schedule
-from dimreturn.contracts import schedule as loop_schedule
+from dimreturn.contracts import schedule  # noqa: F401  (the loop's schedule, also imported from here)
 from dimreturn.factories import make_agent, make_model
 from dimreturn.envs.base import Env, EnvState, tree_where
 from dimreturn.models import Oracle
@@ -78,7 +78,7 @@ class Train:
         self.config = config
         self.env = env or envs.make(config.env, action_repeat=config.action_repeat,
                                     episode_length=config.episode_length)
-        self.schedule: Schedule = loop_schedule(config) if schedule is None else schedule
+        self.schedule: Schedule = contracts.schedule(config) if schedule is None else schedule
         self.model: DynamicsModel = make_model(config, self.env, self.schedule)
         self.agent: Agent = make_agent(config, self.env, self.model)
         # The agent's update jitted, so that the trace is cached: the metric template and the
