@@ -1,5 +1,7 @@
 """SAC/DDPG targets and objectives against independent computations on a toy linear system."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,7 @@ import pytest
 
 from dimreturn import replay as rb
 from dimreturn.config import Config
+from dimreturn.factories import make_agent
 from dimreturn.train import SEED_AXIS, Train
 from toy import LinearEnv
 
@@ -34,10 +37,13 @@ def test_critic_targets_carry_no_gradient(expansion, horizon):
     if expansion != "retrace":
         batch = jax.tree_util.tree_map(lambda x: x[:, 0], batch)
 
-    def tied(critic):  # the critic also appears inside the target
-        return ag._critic_loss(critic, p.replace(target_critic=critic), None, rs.norm, batch, k_t)[0]
+    def with_target(critic):  # the agent's state with this target critic
+        return rs.agent.replace(params=p.replace(target_critic=critic))
 
-    y, _ = ag.critic_target(p.replace(target_critic=p.critic), None, rs.norm, batch, k_t)
+    def tied(critic):  # the critic also appears inside the target
+        return ag.critic_loss(critic, with_target(critic), None, rs.norm, batch, k_t)[0]
+
+    y, _ = ag.critic_target(with_target(p.critic), None, rs.norm, batch, k_t)
     first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if expansion == "retrace" else batch
 
     def constant(critic):
@@ -48,7 +54,7 @@ def test_critic_targets_carry_no_gradient(expansion, horizon):
     leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: jnp.abs(a - b).max(), g_tied, g_const))
     assert max(float(x) for x in leaves) < 1e-6
     # ... and the target does depend on the target critic (so the test above can fail).
-    dy = jax.grad(lambda c: ag.critic_target(p.replace(target_critic=c), None, rs.norm, batch, k_t)[0].sum())(p.critic)
+    dy = jax.grad(lambda c: ag.critic_target(with_target(c), None, rs.norm, batch, k_t)[0].sum())(p.critic)
     assert max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(dy)) > 0
 
 
@@ -61,7 +67,7 @@ def test_ddpg_critic_expansion_target_by_hand(horizon):
     tr, rs = warm(cfg, env)
     ag, p, norm = tr.agent, rs.agent.params, rs.norm
     batch = batch_of(tr, rs, jax.random.PRNGKey(1))
-    y, _ = ag.critic_target(p, None, norm, batch, jax.random.PRNGKey(2))
+    y, _ = ag.critic_target(rs.agent, None, norm, batch, jax.random.PRNGKey(2))
 
     mu = lambda s: jnp.tanh(ag.policy_net.apply(p.target_policy, norm(s)))  # noqa: E731
     gamma = cfg.gamma
@@ -90,7 +96,7 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
         norm = to64(rs.norm)
         batch = to64(batch_of(tr, rs, jax.random.PRNGKey(5), 4))
         key = jax.random.PRNGKey(7)
-        loss = lambda pp: ag._actor_loss(pp, p, None, norm, batch, key)[0]  # noqa: E731
+        loss = lambda pp: ag.actor_loss(pp, p, None, norm, batch, key)[0]  # noqa: E731
         g = jax.grad(loss)(p.policy)
         direction = jax.tree_util.tree_map(lambda x: jax.random.normal(jax.random.PRNGKey(x.size), x.shape, x.dtype), p.policy)
         analytic = sum(float((a * d).sum()) for a, d in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(direction)))
@@ -102,15 +108,16 @@ def test_actor_expansion_gradient_matches_finite_differences(agent):
         # The expanded objective differs from the H = 0 one (the model is really used).
         plain = Config("inverted_pendulum", agent=agent, budget="smoke")
         tr0 = Train(plain, env=env)
-        assert abs(float(loss(p.policy)) - float(tr0.agent._actor_loss(p.policy, p, None, norm, batch, key)[0])) > 1e-6
+        assert abs(float(loss(p.policy)) - float(tr0.agent.actor_loss(p.policy, p, None, norm, batch, key)[0])) > 1e-6
 
 
 class PoisonedAgent:
-    """Wraps an agent: from step ``at`` on, seed 0's ``metric`` (default its critic loss) is
-    NaN, and so is every parameter its update returns (an injected divergence)."""
+    """Wraps the agent that the config names: from step ``at`` on, seed 0's ``metric`` (default
+    its critic loss) is NaN, and so is every parameter its update returns (an injected
+    divergence). Its constructor is an agent factory (``functools.partial`` sets ``at``)."""
 
-    def __init__(self, inner, at, metric="critic_loss"):
-        self.inner, self.at, self.metric = inner, at, metric
+    def __init__(self, config, env, model, at, metric="critic_loss"):
+        self.inner, self.at, self.metric = make_agent(config, env, model), at, metric
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -125,9 +132,8 @@ class PoisonedAgent:
 
 def test_divergence_terminates_only_that_seed():
     cfg = Config("inverted_pendulum", agent="sac", budget="smoke", num_evals=4, total_steps=32 + 64)
-    tr = Train(cfg, env=LinearEnv())
     at = 48
-    tr.agent = PoisonedAgent(tr.agent, at)
+    tr = Train(cfg, env=LinearEnv(), make_agent=functools.partial(PoisonedAgent, at=at))
     res = tr.run(progress=False)
     fate = {s.seed: s for s in res.seeds}
     assert fate[0].status == "diverged" and fate[0].reason == "non-finite loss" and fate[0].terminated_at == at
@@ -144,9 +150,8 @@ def test_a_diverged_seed_gets_back_the_agent_it_had_at_the_start_of_that_interva
     seed 0 has the finite agent of that interval's start at every interval's end after it,
     while seed 1 trains on."""
     cfg = Config("inverted_pendulum", agent="sac", budget="smoke", num_evals=4, total_steps=32 + 64)
-    tr = Train(cfg, env=LinearEnv())
     # Warm-up 32 transitions, then intervals of 16: the first interval's updates are at 33..48.
-    tr.agent = PoisonedAgent(tr.agent, at, metric="actor_grad_std")
+    tr = Train(cfg, env=LinearEnv(), make_agent=functools.partial(PoisonedAgent, at=at, metric="actor_grad_std"))
     keys = tr.keys()
     start, advance = tr.compile(keys)
     rs = start(keys)
@@ -168,7 +173,7 @@ def test_a_diverged_seed_gets_back_the_agent_it_had_at_the_start_of_that_interva
 
 
 def test_the_gradient_std_flags_an_update_before_a_parameter_can_overflow():
-    """Why no parameter is checked (``Train._update``): a finite gradient element whose square
+    """Why no parameter is checked (``Train.update``): a finite gradient element whose square
     overflows float32 already makes the gradient's std non-finite; NaN and inf elements make
     every statistic non-finite."""
     from dimreturn.train_utils import grad_stats
@@ -232,7 +237,7 @@ def test_retrace_target_on_replay_windows_matches_the_recursive_definition(agent
     offsets = np.random.default_rng(0).uniform(-1, 1, w["log_prob"].shape)
     w["log_prob"] = np.asarray([[_tanh_gaussian_log_prob(mean[i, t], std[i, t], w["raw_action"][i, t]) + offsets[i, t]
                                  for t in range(H + 1)] for i in range(offsets.shape[0])], np.float32)
-    y = np.asarray(ag._retrace_target(p, norm, jax.tree_util.tree_map(jnp.asarray, w), key))
+    y = np.asarray(ag.retrace_target(p, norm, jax.tree_util.tree_map(jnp.asarray, w), key))
     gamma, kinds, traces = cfg.gamma, set(), []
     for i in range(y.shape[0]):
         ends = [t for t in range(H + 1) if w["terminated"][i, t] or w["truncated"][i, t]]

@@ -66,13 +66,16 @@ class ToyModel:
     """A learned linear model ``s' = W [s, a]`` behind :class:`dimreturn.contracts.DynamicsModel`,
     trained by one gradient step at pretraining and at each fit. Its parameters count the fits
     and mark the pretraining, its optimiser state counts the gradient steps, and it asks the
-    replay to keep the snapshot of ``s`` (``replay_fields``): a test sees every lifecycle call."""
+    replay to keep the snapshot of ``s`` (``replay_fields``): a test sees every lifecycle call.
+    Its constructor is a :data:`dimreturn.contracts.ModelFactory` (of the config and schedule it
+    reads nothing)."""
 
     needs_snapshots = False
     learned = True
     replay_fields = {"snapshot": True}
 
-    def __init__(self, env: LinearEnv, lr: float = 0.05, batch: int = 16):
+    def __init__(self, config, env: LinearEnv, schedule, lr: float = 0.05, batch: int = 16):
+        del config, schedule
         self.env, self.lr, self.batch = env, lr, batch
 
     def init(self, key, obs_shape, action_size):
@@ -119,13 +122,16 @@ class ToyModel:
 class ToyAgent:
     """A linear critic ``Q(s) = w . s`` behind :class:`dimreturn.contracts.Agent`: uniform
     behaviour, the zero action in evaluation, and one TD step per update toward the H-step
-    target through the model (:func:`dimreturn.estimators.expansion_target`)."""
+    target through the model (:func:`dimreturn.estimators.expansion_target`). Its constructor is
+    a :data:`dimreturn.contracts.AgentFactory` (``functools.partial`` sets the rest); of the
+    config it reads nothing."""
 
     replay_fields = {"next_snapshot": False}
     window = 1
     draws_model_keys = False
 
-    def __init__(self, env: LinearEnv, model, horizon: int = 2, gamma: float = 0.9, lr: float = 0.01):
+    def __init__(self, config, env: LinearEnv, model, horizon: int = 2, gamma: float = 0.9, lr: float = 0.01):
+        del config
         self.env, self.model, self.horizon, self.gamma, self.lr = env, model, horizon, gamma, lr
 
     def init(self, key, obs_shape):
@@ -145,27 +151,36 @@ class ToyAgent:
         del state, norm, obs, key
         return jnp.zeros((self.env.action_size,))
 
-    def critic_target(self, state, model, batch, key):
-        """``[B]`` H-step targets: the replayed transition, then ``H`` model steps of the zero policy."""
+    def policy(self, state, norm):
+        """The zero action, no entropy bonus (evaluation's; behaviour is uniform)."""
+        del state, norm
+        return lambda obs, key: (jnp.zeros((self.env.action_size,)), jnp.zeros(()))
+
+    target_policy = policy
+
+    def critic_target(self, state, model, norm, batch, key):
+        """``[B]`` H-step targets: the replayed transition, then ``H`` model steps of the zero
+        policy; one particle (variance zero)."""
         from dimreturn.estimators import expansion_target
         from dimreturn.models import rollout
 
-        policy = lambda obs, k: (jnp.zeros((self.env.action_size,)), jnp.zeros(()))  # noqa: E731
+        policy = self.target_policy(state, norm)
 
         def one(obs1, r0, d0, k):
             ro = rollout(self.model, model, self.model.start(None, obs1, k), obs1, policy, self.horizon, k, done=d0)
             return expansion_target(r0, d0, ro.rewards, ro.terminated, state["w"] @ ro.obs[-1], self.gamma)
 
         B = batch["reward"].shape[0]
-        return jax.vmap(one)(batch["next_obs"], batch["reward"], batch["terminated"], jax.random.split(key, B))
+        y = jax.vmap(one)(batch["next_obs"], batch["reward"], batch["terminated"], jax.random.split(key, B))
+        return y, jnp.zeros(B)
 
     def update(self, state, model, norm, replay, key, step):
         from dimreturn import replay as rb
 
-        del norm, step
+        del step
         k_batch, k_target = jax.random.split(key)
         batch = rb.sample(replay, k_batch, 16)
-        y = jax.lax.stop_gradient(self.critic_target(state, model, batch, k_target))
+        y = jax.lax.stop_gradient(self.critic_target(state, model, norm, batch, k_target)[0])
         loss, g = jax.value_and_grad(lambda w: jnp.mean(jnp.square(batch["obs"] @ w - y)))(state["w"])
         return {"w": state["w"] - self.lr * g}, {"critic_loss": loss, "critic_grad_mean": g.mean(),
                                                  "target_mean": y.mean()}

@@ -46,8 +46,10 @@ class ContinuousAgent:
     """SAC (``config.agent == 'sac'``) or DDPG (``'ddpg'``) with the configured expansion: an
     :class:`~dimreturn.contracts.Agent`.
 
-    Public target helpers (the Q3 and appendix-A analyses use them): :meth:`dist`,
-    :meth:`target_action`, :meth:`policy_action`, :meth:`value`, :meth:`critic_target`.
+    Its constructor is an :data:`~dimreturn.contracts.AgentFactory`. Public helpers of the
+    targets and objectives (the Q3, probe and appendix-A analyses and the tests use them):
+    :meth:`dist`, :meth:`target_action`, :meth:`policy_action`, :meth:`value`,
+    :meth:`retrace_target`, :meth:`critic_loss`, :meth:`actor_loss`.
     """
 
     draws_model_keys = True
@@ -149,6 +151,14 @@ class ContinuousAgent:
             return self.target_action(params, nobs, key)
         return jnp.tanh(self.policy_net.apply(params.policy, nobs)), jnp.zeros(nobs.shape[:-1])
 
+    def policy(self, state: AgentState, norm: Normalizer):
+        """:meth:`policy_action` as a rollout takes it (:meth:`dimreturn.contracts.Agent.policy`)."""
+        return lambda obs, key: self.policy_action(state.params, norm(obs), key)
+
+    def target_policy(self, state: AgentState, norm: Normalizer):
+        """:meth:`target_action` as a rollout takes it (:meth:`dimreturn.contracts.Agent.target_policy`)."""
+        return lambda obs, key: self.target_action(state.params, norm(obs), key)
+
     def value(self, params: Params, critic: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
         """``V(s) = min_i Q_i(s, a) - alpha log pi(a|s)``, one action sample (``eq:n_step_q``)."""
         nobs = norm(obs)
@@ -156,11 +166,13 @@ class ContinuousAgent:
         return self.critic_net.apply(critic, nobs, a).min(-1) + ent
 
     # ----- critic targets -----------------------------------------------------------------
-    def critic_target(self, params: Params, model: Any, norm: Normalizer, batch: Any, key: jax.Array):
-        """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance."""
+    def critic_target(self, state: AgentState, model: Any, norm: Normalizer, batch: Any, key: jax.Array):
+        """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance
+        (:meth:`dimreturn.contracts.Agent.critic_target`)."""
+        params = state.params
         B = batch["reward"].shape[0]
         if self.expansion == "retrace":
-            return self._retrace_target(params, norm, batch, key), jnp.zeros(B)
+            return self.retrace_target(params, norm, batch, key), jnp.zeros(B)
         if self.expansion != "critic":  # plain SAC/DDPG target, eq:max_ent_critic_loss
             v = self.value(params, params.target_critic, norm, batch["next_obs"], key)
             y = jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None, 0))(
@@ -171,7 +183,7 @@ class ContinuousAgent:
         k_start, k_roll = jax.random.split(key)
         starts = jax.vmap(self.model.start)(batch.get("next_snapshot"), batch["next_obs"],
                                             jax.random.split(k_start, B))
-        policy = lambda obs, k: self.target_action(params, norm(obs), k)  # noqa: E731
+        policy = self.target_policy(state, norm)
 
         def one(start, obs0, r0, d0, k):
             def particle(kp):
@@ -187,7 +199,7 @@ class ContinuousAgent:
                                 jax.random.split(k_roll, B))
         return y, pvar
 
-    def _retrace_target(self, params: Params, norm: Normalizer, w: Any, key: jax.Array) -> jax.Array:
+    def retrace_target(self, params: Params, norm: Normalizer, w: Any, key: jax.Array) -> jax.Array:
         """Retrace over replayed windows ``[B, H+1]`` (eq:n_step_retrace).
 
         One policy pass and one target-critic pass per window: both read ``s_t`` (``t = 1..H+1``)
@@ -208,10 +220,13 @@ class ContinuousAgent:
         return jax.vmap(estimators.retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
             w["reward"], q, v, traces, w["terminated"], w["truncated"], self.gamma, self.hp.retrace_lambda)
 
-    def _critic_loss(self, critic: Any, params: Params, model: Any, norm: Normalizer, batch: Any,
-                     key: jax.Array):
-        """``0.5 E[(Q_i(s, a) - y)^2]`` over both heads; the target ``y`` carries no gradient."""
-        y, pvar = jax.lax.stop_gradient(self.critic_target(params, model, norm, batch, key))
+    def critic_loss(self, critic: Any, state: AgentState, model: Any, norm: Normalizer, batch: Any,
+                    key: jax.Array):
+        """``0.5 E[(Q_i(s, a) - y)^2]`` over both heads of ``critic``, ``y`` the
+        :meth:`critic_target` of ``state`` (carrying no gradient): ``eq:max_ent_critic_loss``,
+        ``eq:h_step_critic_loss`` of arXiv 2412.20537, or Retrace's. Returns the loss and ``(y,
+        particle variance)``."""
+        y, pvar = jax.lax.stop_gradient(self.critic_target(state, model, norm, batch, key))
         first = jax.tree_util.tree_map(lambda x: x[:, 0], batch) if self.expansion == "retrace" else batch
         q = self.critic_net.apply(critic, norm(first["obs"]), first["action"])
         return 0.5 * jnp.mean(jnp.square(q - y[:, None])), (y, pvar)
@@ -229,9 +244,11 @@ class ContinuousAgent:
                 return jnp.tanh(self.policy_net.apply(policy_params, norm(obs))), jnp.zeros(())
         return act
 
-    def _actor_loss(self, policy_params: Any, params: Params, model: Any, norm: Normalizer,
-                    batch: Any, key: jax.Array) -> jax.Array:
-        """Minus the actor objective ``Q^H(s, a) - alpha log pi(a|s)``, ``a ~ pi`` reparameterised.
+    def actor_loss(self, policy_params: Any, params: Params, model: Any, norm: Normalizer,
+                   batch: Any, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Minus the actor objective ``Q^H(s, a) - alpha log pi(a|s)``, ``a ~ pi`` reparameterised,
+        of ``policy_params`` (the other networks and the temperature from ``params``); returns it
+        and ``log pi(a|s)`` at the replayed states (the temperature's update reads it).
 
         tex ``eq:max_ent_actor_loss`` (H = 0) and ``eq:h_step_actor_loss`` (actor expansion): the
         gradient flows through ``H`` model steps from the replayed ``s_0`` (through the physics
@@ -289,11 +306,11 @@ class ContinuousAgent:
 
         # Critic, eq:max_ent_critic_loss / eq:h_step_critic_loss.
         target_in = windows if self.expansion == "retrace" else batch
-        (critic_loss, (y, pvar)), cg = jax.value_and_grad(self._critic_loss, has_aux=True)(
-            p.critic, p, model, norm, target_in, k_target)
+        (critic_loss, (y, pvar)), cg = jax.value_and_grad(self.critic_loss, has_aux=True)(
+            p.critic, state, model, norm, target_in, k_target)
 
         # Actor, eq:max_ent_actor_loss / eq:h_step_actor_loss.
-        (actor_loss, logp), ag = jax.value_and_grad(self._actor_loss, has_aux=True)(
+        (actor_loss, logp), ag = jax.value_and_grad(self.actor_loss, has_aux=True)(
             p.policy, p, model, norm, batch, k_actor)
         upd, policy_opt = self.policy_tx.update(ag, state.policy_opt)
         c_upd, critic_opt = self.critic_tx.update(cg, state.critic_opt)

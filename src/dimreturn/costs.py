@@ -172,19 +172,21 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
 
     import jax
 
+    from dimreturn.contracts import schedule
     from dimreturn.train import Train
 
     machine = _machine()
-    train = Train(config)
-    real = train.schedule
+    real = schedule(config)
+    # The loop of the run, its intervals cut to segments (the warm-up, which the model's
+    # hold-out is sized by, stays the run's).
     steps = min(real.steps_per_interval, steps or SEGMENT_STEPS[config.preset.family])
-    train.schedule = dataclasses.replace(real, steps_per_interval=steps)
+    train = Train(config, schedule=dataclasses.replace(real, steps_per_interval=steps))
     keys = train.keys()
     with _Clock() as compiled:
         start, advance = train.compile(keys)
     with _Clock() as started:
         rs = jax.block_until_ready(start(keys))
-    evaluate = jax.jit(train._over_seeds(lambda pair: train.evaluate(*pair)))
+    evaluate = jax.jit(train.over_seeds(lambda pair: train.evaluate(*pair)))
     eval_keys = jax.random.split(jax.random.PRNGKey(1), config.seeds)
     jax.block_until_ready(evaluate((rs, eval_keys)))  # compile (not counted: the run's compile has it)
     segments_, evals = [], []

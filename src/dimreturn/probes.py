@@ -65,6 +65,7 @@ from dimreturn.config import Config
 from dimreturn.contracts import Schedule
 from dimreturn.envs.base import Env
 from dimreturn.estimators import expansion_target
+from dimreturn.factories import make_agent, make_model
 from dimreturn.models import Oracle, rollout
 from dimreturn.networks import RunningMoments
 from dimreturn.target_analysis import first_step, mean_over_samples, monte_carlo
@@ -94,19 +95,22 @@ class CheckpointProbes:
     """The probes of ``config.probes`` (:class:`dimreturn.config.Probes`) for a run of ``config`` on ``env``."""
 
     def __init__(self, config: Config, env: Env, schedule: Schedule):
-        from dimreturn.continuous import ContinuousAgent
-        from dimreturn.ensemble import Ensemble
-
         self.spec = spec = config.probes
         self.gamma = config.gamma
         self.batch_size = config.batch_size
         self.oracle = Oracle(env)
         self.models = {}
         for name in spec.models:
-            self.models[name] = self.oracle if name == "oracle" else Ensemble(
-                _variant(config, "critic", 1, "ensemble"), env, schedule, pretrain_steps=spec.fit_steps)
+            if name == "oracle":
+                self.models[name] = self.oracle
+                continue
+            # A CE (NN) run's ensemble, whose pretraining is the fit at each checkpoint.
+            variant = _variant(config, "critic", 1, "ensemble")
+            variant = dataclasses.replace(variant, ensemble=dataclasses.replace(variant.ensemble,
+                                                                                pretrain_steps=spec.fit_steps))
+            self.models[name] = make_model(variant, env, schedule)
         # Actor expansion at every H > 0 through every model; H = 0 is the run's agent's own loss.
-        self.actor_expansion = {(name, h): ContinuousAgent(_variant(config, "actor", h, name), env, model)
+        self.actor_expansion = {(name, h): make_agent(_variant(config, "actor", h, name), env, model)
                                 for name, model in self.models.items() for h in spec.horizons if h > 0}
 
     @property
@@ -170,12 +174,12 @@ class CheckpointProbes:
             g, _ = jax.grad(loss_of, has_aux=True)(p.policy, p, model_params, norm, batch, key)
             return grad_stats(g)["std"]
 
-        plain = std(agent._actor_loss, None) if 0 in self.spec.horizons else None
+        plain = std(agent.actor_loss, None) if 0 in self.spec.horizons else None
         out = {}
         for name in self.models:
             for h in self.spec.horizons:
                 out[f"probe_actor_grad_std_{name}_h{h}"] = plain if h == 0 else std(
-                    self.actor_expansion[(name, h)]._actor_loss, params[name])
+                    self.actor_expansion[(name, h)].actor_loss, params[name])
         return out
 
     def actor_gradients(self, agent: Any, agent_state: Any, state: ProbeState, params: dict[str, Any], norm: Any,
@@ -198,8 +202,7 @@ class CheckpointProbes:
         max_h = max(spec.horizons)
         names = list(self.models)
 
-        def policy(obs, k):  # the policy that critic targets evaluate (DDPG: the target policy)
-            return agent.target_action(p, norm(obs), k)
+        policy = agent.target_policy(agent_state, norm)  # the policy that critic targets evaluate
 
         def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
             return agent.value(p, p.target_critic, norm, obs, k)
