@@ -205,7 +205,7 @@ def test_a_checkpoints_progress_shortens_the_runs_estimate(tmp_path, monkeypatch
 
     monkeypatch.setenv(checkpoint.ROOT_ENV, str(tmp_path / "checkpoints"))
     whole = costs.Estimate(compile_s=10.0, run_s=100.0, source="measured")
-    monkeypatch.setattr(costs, "estimate", lambda config: whole)
+    monkeypatch.setattr(costs, "estimate", lambda config, table=None: whole)
     assert checkpoint.progress(SAC) == 0.0 and costs.default_estimate(SAC) == whole  # no checkpoint
     done = SAC.num_evals // 2
     history = [{"step": np.array([i, i])} for i in range(done)]
