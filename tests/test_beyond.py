@@ -16,6 +16,7 @@ from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond, narrative, tidy
 from dimreturn.analysis import synthetic as syn
 from dimreturn.config import Config, parse_method
+from dimreturn.analysis.labels import FAILS, HOLDS, UNSETTLED
 
 REPS = 60
 
@@ -212,20 +213,20 @@ def test_saturating_horizon_known_answer():
     out = beyond.saturating_horizon(separable, ["sac-ce-oracle", "sac-ae-oracle"])
     by = out.set_index(["env", "method"])
     a_ce = by.loc[("a", "sac-ce-oracle")]
-    assert (a_ce["best"], a_ce["saturating"], a_ce["verdict"]) == (5, 3, "agrees")
+    assert (a_ce["best"], a_ce["saturating"], a_ce["verdict"]) == (5, 3, HOLDS)
     assert a_ce["saturating_score"] == pytest.approx(1.2) and a_ce["horizons"] == "0, 1, 3, 5, 10"
     assert a_ce["best_hi"] - a_ce["best_score"] == pytest.approx(12.7062 * np.sqrt(2) * 0.01, rel=1e-4)
     a_ae = by.loc[("a", "sac-ae-oracle")]
-    assert (a_ae["best"], a_ae["saturating"], a_ae["degrades"], a_ae["verdict"]) == (1, 1, True, "agrees")
+    assert (a_ae["best"], a_ae["saturating"], a_ae["degrades"], a_ae["verdict"]) == (1, 1, True, HOLDS)
     assert a_ae["longest_hi"] == pytest.approx(0.5 - 1.1 + 4.302653 * 2 * 0.01, rel=1e-4)
     b_ce = by.loc[("b", "sac-ce-oracle")]
-    assert (b_ce["best"], b_ce["saturating"], b_ce["verdict"]) == (10, 10, "disagrees")
+    assert (b_ce["best"], b_ce["saturating"], b_ce["verdict"]) == (10, 10, FAILS)
     assert (beyond.ALL_ENVS, "sac-ce-oracle") in by.index
     dqn = beyond.saturating_horizon(separable, ["dqn-ce-oracle"])
-    assert dqn[["env", "saturating", "verdict"]].values.tolist() == [["breakout", 0, "agrees"]]
+    assert dqn[["env", "saturating", "verdict"]].values.tolist() == [["breakout", 0, HOLDS]]
     text = narrative.saturating_horizon(out)
-    assert "agrees in 3 of 4 (env, method) pairs, disagrees in 1 and cannot tell in 0" in text
-    assert "It disagrees for CE (oracle) on B (H=10)." in text
+    assert "holds in 3 of 4 (env, method) pairs, does not hold in 1 and is not settled in 0" in text
+    assert "It does not hold for CE (oracle) on B (H=10)." in text
     assert "**AE (oracle)** (paper: stops before H = 5, or gets worse for long horizons" in text
 
 
@@ -235,7 +236,7 @@ def test_a_gap_smaller_than_the_interval_of_the_difference_does_not_saturate():
     wide = make_table({("a", "sac", 0): _spread_seeds(10.0, 0.4), ("a", "sac-ce-oracle", 1): _spread_seeds(11.0, 0.4),
                        ("a", "sac-ce-oracle", 5): _spread_seeds(12.1, 0.4)})
     sat = beyond.saturating_horizon(wide, ["sac-ce-oracle"]).set_index("env")
-    assert sat.loc["a", ["best", "saturating", "verdict"]].tolist() == [5, 0, "agrees"]
+    assert sat.loc["a", ["best", "saturating", "verdict"]].tolist() == [5, 0, HOLDS]
 
 
 # A grid cut per env, as the quick budget's: CE runs H = 10 in env 'a' only, AE runs in 'a' only.
@@ -273,16 +274,16 @@ def test_an_aggregate_compares_a_method_over_the_same_envs_at_every_horizon():
 
 
 @pytest.mark.parametrize("method, grid, saturating, degrades, verdict", [
-    ("sac-ce-oracle", (0, 1, 3), 3, False, "cannot tell"),  # still rising where the grid ends, before H = 5
-    ("sac-ce-oracle", (0, 1, 3), 0, False, "agrees"),
-    ("sac-retrace", (0, 1, 3, 5, 10), 5, False, "agrees"),
-    ("sac-ce-oracle", (0, 1, 3, 5, 10, 20, 30), 10, False, "disagrees"),
-    ("sac-ce-ensemble", (0, 1, 3, 5, 10), 10, False, "disagrees"),  # still rising past H = 5
-    ("sac-ae-oracle", (0, 3), 3, True, "agrees"),
-    ("sac-ae-oracle", (0, 3), 3, False, "cannot tell"),
-    ("sac-ae-oracle", (0, 1, 3, 5, 10), 5, False, "disagrees"),
-    ("dqn-retrace", (0, 3), 3, False, "disagrees"),
-    ("dqn-ce-oracle", (0, 1, 3), 0, False, "agrees"),
+    ("sac-ce-oracle", (0, 1, 3), 3, False, UNSETTLED),  # still rising where the grid ends, before H = 5
+    ("sac-ce-oracle", (0, 1, 3), 0, False, HOLDS),
+    ("sac-retrace", (0, 1, 3, 5, 10), 5, False, HOLDS),
+    ("sac-ce-oracle", (0, 1, 3, 5, 10, 20, 30), 10, False, FAILS),
+    ("sac-ce-ensemble", (0, 1, 3, 5, 10), 10, False, FAILS),  # still rising past H = 5
+    ("sac-ae-oracle", (0, 3), 3, True, HOLDS),
+    ("sac-ae-oracle", (0, 3), 3, False, UNSETTLED),
+    ("sac-ae-oracle", (0, 1, 3, 5, 10), 5, False, FAILS),
+    ("dqn-retrace", (0, 3), 3, False, FAILS),
+    ("dqn-ce-oracle", (0, 1, 3), 0, False, HOLDS),
 ])
 def test_paper_verdict(method, grid, saturating, degrades, verdict):
     assert beyond._paper_verdict(method, grid, saturating, degrades)[1] == verdict

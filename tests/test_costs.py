@@ -65,6 +65,36 @@ def test_one_probe_and_the_plain_agent_make_a_line():
     assert other.estimate(ce(3)) is None
 
 
+def test_a_probed_run_pays_its_probes_once_per_checkpoint_and_its_steps_line_up_with_the_plain_agent():
+    from dimreturn.config import Probes
+
+    probed = Config("hopper", budget="quick", probes=Probes.for_budget("quick"))
+    plain = Config("hopper", budget="quick")
+    assert family(probed) != family(plain)  # the probes' size sets their cost: a family of their own
+    p = dataclasses.replace(probe(probed, step_s=0.3), probes_cpu_s=40.0, probes_s=80.0)
+    table = CostTable([p])
+    sch = schedule(probed)
+    est = table.estimate(probed)
+    assert est.source == "measured"
+    probed_checkpoints = sch.num_intervals // probed.probes.every  # every 5th of 50, the last among them
+    assert probed_checkpoints == 10
+    assert est.run_s == pytest.approx(2.0 + sch.num_intervals * (sch.steps_per_interval * 0.3 + 0.5)
+                                      + probed_checkpoints * 40.0)
+    # How often the probes measure is not part of the kind: one probe prices every spacing.
+    every = dataclasses.replace(probed, probes=dataclasses.replace(probed.probes, every=1))
+    assert table.estimate(every).run_s == pytest.approx(est.run_s + 40 * 40.0)
+    assert table.estimate(plain) is None  # no probe of the plain kind itself
+    # Expanded runs of the env take the probed run's step (which leaves its probes out) as H = 0.
+    ce5 = Config("hopper", expansion="critic", horizon=5, budget="quick")
+    ce3 = dataclasses.replace(ce5, horizon=3)
+    table.add(probe(ce5, step_s=1.3))
+    sch3 = schedule(ce3)
+    assert table.estimate(ce3).run_s == pytest.approx(2.0 + sch3.num_intervals * (sch3.steps_per_interval * 0.9 + 0.5))
+    # A stored probe made before probes were costed reads as one without any.
+    assert Probe(**{k: v for k, v in dataclasses.asdict(probe(plain, 0.1)).items()
+                    if not k.startswith("probes")}).probes_cpu_s == 0.0
+
+
 def test_the_probe_set_estimates_every_config_of_the_quick_budget():
     configs = costs.budget_configs("quick")
     chosen = probe_set(configs)

@@ -127,21 +127,21 @@ def saturation(verdicts, all_verdict=None):
 
 
 def test_the_horizon_verdict_is_the_aggregated_rows_where_there_is_one():
-    two = {"inverted_pendulum": "agrees", "cartpole_swingup": "cannot tell"}
-    assert findings.stops_with_horizon(saturation(two, "agrees"), "sac-ce-oracle", "c").verdict == HOLDS
+    two = {"inverted_pendulum": HOLDS, "cartpole_swingup": UNSETTLED}
+    assert findings.stops_with_horizon(saturation(two, HOLDS), "sac-ce-oracle", "c").verdict == HOLDS
     assert findings.stops_with_horizon(saturation(two), "sac-ce-oracle", "c").verdict == UNSETTLED
-    bad = {"inverted_pendulum": "agrees", "cartpole_swingup": "disagrees"}
+    bad = {"inverted_pendulum": HOLDS, "cartpole_swingup": FAILS}
     assert findings.stops_with_horizon(saturation(bad), "sac-ce-oracle", "c").verdict == FAILS
     assert findings.stops_with_horizon(saturation(bad), "sac-retrace", "c").verdict == UNMEASURED
 
 
 def test_an_aggregate_over_part_of_the_grid_leaves_the_verdict_to_the_envs():
     # the grid cut per env: H = 10 in inverted_pendulum only; the aggregate (H = 0, 1, 5) cannot tell
-    sat = saturation({"inverted_pendulum": "agrees", "cartpole_swingup": "agrees"}, "cannot tell")
+    sat = saturation({"inverted_pendulum": HOLDS, "cartpole_swingup": HOLDS}, UNSETTLED)
     sat.loc[sat["env"] == "inverted_pendulum", "horizons"] = "0, 1, 5, 10"
     f = findings.stops_with_horizon(sat, "sac-ce-oracle", "c")
     assert f.verdict == HOLDS and "The aggregate covers only the horizons every env ran (H = 0, 1, 5)" in f.evidence
-    sat.loc[sat["env"] == "cartpole_swingup", "verdict"] = "cannot tell"
+    sat.loc[sat["env"] == "cartpole_swingup", "verdict"] = UNSETTLED
     assert findings.stops_with_horizon(sat, "sac-ce-oracle", "c").verdict == UNSETTLED
 
 

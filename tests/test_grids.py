@@ -1,5 +1,7 @@
 """Named grids: what each figure runs at each budget, overrides, and what a budget drops."""
 
+import dataclasses
+
 import pytest
 
 from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config, TargetAnalysis, parse_method
@@ -139,8 +141,50 @@ def test_the_quick_cut_is_listed_and_every_cut_run_is_a_cell_the_findings_asked_
     cells = {(name, c.env, c.method, c.horizon) for name, cs in cut.items() for c in cs}
     assert ("sac_main", "inverted_pendulum", "sac-ae-oracle", 5) in cells
     assert ("sac_main", "cartpole_swingup", "sac-ce-oracle", 3) in cells
-    assert not any(h in (0, 10) for _, _, _, h in cells)  # baselines and the plateau are kept
+    # Of the envs quick keeps, the baselines and the plateau are kept (the campaign's envs are
+    # asked for whole until their records land).
+    quick_envs = {c.env for g in GRIDS.values() for c in g.configs("quick")}
+    assert not any(h in (0, 10) for _, env, _, h in cells if env in quick_envs)
 
+
+
+def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with_probes_on_the_baselines():
+    from dimreturn.config import Probes
+    from dimreturn.grids import CAMPAIGN, QUICK_PROBED, campaign_configs, cut_cells
+
+    runs = campaign_configs("quick")
+    assert campaign_configs("smoke") == campaign_configs("paper") == []
+    kept = {c.key for g in GRIDS.values() for c in g.configs("quick")}
+    assert runs and not {c.key for c in runs} & kept and len(keys(runs)) == len(runs)
+    # Priority: Hopper's baseline first, then its critic expansion; the MinAtar games last.
+    assert (runs[0].env, runs[0].horizon) == ("hopper", 0) and runs[1].method == "sac-ce-oracle"
+    assert [c.env for c in runs if c.discrete][-1] == "space_invaders" and not any(
+        c.discrete for c in runs[:len([c for c in runs if not c.discrete])])
+    # Every cell of CAMPAIGN, each horizon once; the plain runs of the probed envs carry the
+    # budget's probes, nothing else does.
+    want = {(env, method if h else "none", h) for grid, env, method, hs in CAMPAIGN for h in hs}
+    have = {(c.env, c.method.split("-", 1)[1] if c.horizon else "none", c.horizon) for c in runs}
+    assert have == want
+    for c in runs:
+        assert c.seeds == 3 and c.budget == "quick"
+        assert c.probes == (Probes.for_budget("quick") if c.horizon == 0 and c.env in QUICK_PROBED else None)
+    # The findings ask for them: the Budgets page's cut lists them (and lists them apart).
+    asked = {c.key for cs in cut_cells("quick").values() for c in cs}
+    assert keys(runs) <= asked
+
+
+def test_a_scope_puts_probes_on_the_plain_runs_of_its_probed_envs_only():
+    from dimreturn.config import Probes
+    from dimreturn.grids import Scope
+
+    grid = GRIDS["sac_main"]
+    scoped = dataclasses.replace(grid, scopes={"quick": Scope(cells={"hopper": {"retrace": (0, 3)},
+                                                                     "inverted_pendulum": {"retrace": (0,)}},
+                                                              probes=("hopper",))})
+    by = {(c.env, c.horizon): c for c in scoped.configs("quick")}
+    assert set(by) == {("hopper", 0), ("hopper", 3), ("inverted_pendulum", 0)}
+    assert by["hopper", 0].probes == Probes.for_budget("quick")
+    assert by["hopper", 3].probes is None and by["inverted_pendulum", 0].probes is None
 
 
 def test_target_analysis_runs_are_sac_baselines_that_measure_targets():

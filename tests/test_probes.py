@@ -206,11 +206,21 @@ def test_probes_are_part_of_the_key_only_when_set_and_survive_a_round_trip():
 
 
 # ----- a run with probes ---------------------------------------------------------------------
+def test_the_probes_measure_at_every_every_th_checkpoint_and_at_the_last():
+    from dimreturn.probes import probed
+
+    assert [i for i in range(1, 51) if probed(5, i, 50)] == list(range(5, 51, 5))
+    assert [i for i in range(1, 11) if probed(3, i, 10)] == [3, 6, 9, 10]
+    assert all(probed(1, i, 7) for i in range(1, 8))
+    assert bool(probed(4, jnp.int32(8), 9)) and not bool(probed(4, jnp.int32(7), 9))
+
+
 def test_a_smoke_run_with_probes_adds_finite_columns_and_trains_on_the_same_numbers():
-    """InvertedPendulum at smoke with the smoke probes: every documented column, finite at every
-    checkpoint; the training metrics those of the same run without probes (same keys for
-    training: the probes' are folded out apart), equal to float32 rounding (XLA rounds the
-    larger program's updates otherwise, see dimreturn.probes)."""
+    """InvertedPendulum at smoke with the smoke probes (``every = 2``): every documented column,
+    NaN at the first of the two checkpoints (not probed) and finite at the last; the training
+    metrics those of the same run without probes (same keys for training: the probes' are
+    folded out apart), equal to float32 rounding (XLA rounds the larger program's updates
+    otherwise, see dimreturn.probes)."""
     probed = Config("inverted_pendulum", budget="smoke", probes=SMOKE)
     result = Train(probed).run(progress=False)
     plain = Train(Config("inverted_pendulum", budget="smoke")).run(progress=False)
@@ -222,7 +232,10 @@ def test_a_smoke_run_with_probes_adds_finite_columns_and_trains_on_the_same_numb
                          f"probe_target_bias_{model}_h{h}"}
     table = result.metrics
     assert {c for c in table.columns if c.startswith("probe_")} == expected
-    assert np.isfinite(table[sorted(expected)].to_numpy()).all()
+    assert SMOKE.every == probed.num_evals == 2
+    first = table["step"] == table["step"].min()
+    assert np.isnan(table.loc[first, sorted(expected)].to_numpy()).all()
+    assert np.isfinite(table.loc[~first, sorted(expected)].to_numpy()).all()
     assert len(table) == len(plain.metrics) == probed.seeds * probed.num_evals
     # at H = 0 the objective and the target use no model: one number for every model
     for kind in ("actor_grad_std", "target_var", "target_bias"):

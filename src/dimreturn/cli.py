@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from dimreturn.config import AGENTS, BUDGET_NAMES, ENVS, EXPANSIONS, MODELS
+from dimreturn.config import AGENTS, BUDGET_NAMES, ENVS, EXPANSIONS, MODELS, describe
 
 
 
@@ -169,8 +169,6 @@ MODEL_BASED = ("critic", "actor")
 def baseline_run(*configs) -> str:
     """What an expansion asked for at H = 0 trains, in words: the baseline, which every method
     shares (:class:`~dimreturn.config.Config` stores H = 0 as the plain agent, so one record)."""
-    from dimreturn.config import describe
-
     agents = sorted({c.agent.upper() for c in configs})
     runs = "; ".join(describe(c) for c in configs)
     return f"the baseline, plain {' and '.join(agents)} without expansion or model: {runs}"
@@ -240,7 +238,9 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         "sweep", help="run a named grid of the paper into the results store",
         description="Run every config of a named grid at a budget that the results store lacks, longest "
                     "estimate first. A killed sweep resumes when started again.")
-    p.add_argument("grid", choices=list(GRIDS), help="the figure's grid")
+    p.add_argument("grid", choices=[*GRIDS, "campaign"],
+                   help="the figure's grid, or campaign: the cells the quick grids take in once their records are "
+                        "committed (dimreturn.grids.CAMPAIGN; --envs, --methods and --horizons narrow it)")
     add_pool_options(p, 1, "runs at a time (local: >1 runs each in a subprocess; submitit-local: processes)")
     p.add_argument("--envs", nargs="+", help="only these envs of the grid")
     p.add_argument("--horizons", nargs="+", type=int, help="only these horizons of the grid")
@@ -292,6 +292,8 @@ def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
                      f"`make venv DEVICE=cuda` (on a filesystem the nodes share)")
     if not _writable("sweep", "--results", args.results, dry_run=True):
         return 2
+    if args.grid == "campaign":
+        return _campaign(args, parser, plan, now, overrides)
     try:
         resolved = get_grid(args.grid).resolve(args.budget, **overrides)
         if args.methods:  # an expansion method asked for at H = 0 gets the shared baseline: say so
@@ -317,7 +319,53 @@ def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     except ValueError as error:
         print(f"dimreturn sweep: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (sweep.Interrupted): the workers are stopped
+    except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (processes.Interrupted): the workers are stopped
+        print("dimreturn sweep: interrupted; what finished is stored, the same sweep resumes", file=sys.stderr)
+        return getattr(interrupt, "status", 130)
+    return 0 if summary.ok else 1
+
+
+def _campaign(args: argparse.Namespace, parser: argparse.ArgumentParser, plan: dict[str, Any], now: float,
+              overrides: dict[str, Any]) -> int:
+    """``sweep campaign``: the runs of :func:`dimreturn.grids.campaign_configs`, on the local executor."""
+    from dimreturn.grids import campaign_configs
+    from dimreturn.plan import hours, plan_deadline
+    from dimreturn.store import Store
+    from dimreturn.sweep import run_configs
+
+    given = [f"--{axis}" for axis in ("gammas", "seeds") if overrides[axis] is not None]
+    if given:
+        parser.error(f"sweep campaign takes no {', '.join(given)}: its cells are dimreturn.grids.CAMPAIGN")
+    if args.budget != "quick":
+        parser.error(f"sweep campaign: --budget {args.budget} is not allowed; allowed: quick (the campaign is "
+                     "quick's; the other budgets' grids hold these cells already)")
+    if args.executor != "local":
+        parser.error(f"sweep campaign: --executor {args.executor} is not allowed; allowed: local")
+    try:
+        configs = campaign_configs(args.budget, envs=args.envs, methods=args.methods, horizons=args.horizons)
+    except ValueError as error:
+        parser.error(str(error))
+    said = device_and_cost("sweep", args, plan, lambda: configs)
+    if said == 2:
+        return 2
+    print("\n".join(said), flush=True)
+    if args.dry_run:
+        store = Store(args.results, read_only=True)
+        missing = [c for c in configs if not store.has(c)]
+        pool = plan_deadline(missing, plan["estimate"], args.jobs, plan["deadline"], now)
+        for c in configs:
+            seconds = pool.seconds.get(c.key)
+            print(f"stored   {describe(c)}" if c.key not in pool.seconds else
+                  f"missing  {describe(c)}  ({'no estimate' if seconds is None else 'estimated ' + hours(seconds)})")
+        print(f"campaign at {args.budget}: {pool.summary(len(configs), len(configs) - len(missing))}")
+        return 0
+    if not _writable("sweep", "--results", args.results):
+        return 2
+    try:
+        summary = run_configs("campaign", args.budget, configs, results=args.results, jobs=args.jobs,
+                              compilation_cache=False if args.no_jax_cache else args.jax_cache,
+                              run_fn=plan["run_fn"], deadline=plan["deadline"], estimate=plan["estimate"])
+    except KeyboardInterrupt as interrupt:
         print("dimreturn sweep: interrupted; what finished is stored, the same sweep resumes", file=sys.stderr)
         return getattr(interrupt, "status", 130)
     return 0 if summary.ok else 1

@@ -237,7 +237,10 @@ class Probes:
 
     The oracle is the simulator restarted from replayed snapshots; the ensemble
     (:class:`EnsembleHyper`, as a CE (NN) run of the config has it) is fitted on the replay at
-    every checkpoint for ``fit_steps`` gradient steps, from where it stood at the previous one.
+    every probed checkpoint for ``fit_steps`` gradient steps, from where it stood at the previous
+    one. ``every``: the probes measure at every ``every``-th checkpoint and at the last (their
+    columns are NaN at the others): on the slow simulators they cost more than the training
+    between two checkpoints.
     """
 
     samples: int = 10_000
@@ -248,15 +251,16 @@ class Probes:
     gradient_batches: int = 10
     fit_steps: int = 2_000
     chunk: int = 1_000  # samples of the target probe rolled out at once (memory bound)
+    every: int = optional(1)
 
     @classmethod
     def for_budget(cls, budget: str) -> "Probes":
-        if budget == "smoke":
+        if budget == "smoke":  # every = 2: the first of its two checkpoints skips the probes, the last has them
             return cls(samples=4, particles=4, mc_horizon=8, horizons=(0, 1, 3), gradient_batches=1, fit_steps=4,
-                       chunk=4)
-        if budget == "quick":
+                       chunk=4, every=2)
+        if budget == "quick":  # 10 of the 50 checkpoints (book/measured/costs.md: the probes' cost)
             return cls(samples=64, particles=16, mc_horizon=100, horizons=PAPER_HORIZONS, gradient_batches=4,
-                       fit_steps=500, chunk=64)
+                       fit_steps=500, chunk=64, every=5)
         return cls()
 
 
@@ -298,15 +302,18 @@ BUDGETS: dict[str, BudgetSpec] = {
     # 3 seeds; InvertedPendulum at paper scale, the other envs shortened.
     "quick": BudgetSpec(
         "quick", seeds=3, eval_envs=16,
-        # Cartpole and the MinAtar games shortened to what the cost model affords (see the Budgets
-        # page); DQN learns Breakout within 100k frames (book/measured/dqn_learning.md).
-        steps_cap={"cartpole_swingup": 30_000, "hopper": 100_000, "walker2d": 100_000,
-                   "halfcheetah": 100_000, "breakout": 100_000, "freeway": 100_000,
+        # Cartpole, the locomotion tasks and the MinAtar games shortened to what the cost model
+        # affords (see the Budgets page); DQN learns Breakout within 100k frames
+        # (book/measured/dqn_learning.md). On Hopper critic expansion through the simulator costs
+        # about 50x a plain SAC update at H = 5 (book/measured/costs.md): at 30k transitions its
+        # H = 1, 3 and 5 runs take about 14 job-hours, at 100k they would take 50.
+        steps_cap={"cartpole_swingup": 30_000, "hopper": 30_000, "walker2d": 30_000,
+                   "halfcheetah": 30_000, "breakout": 100_000, "freeway": 100_000,
                    "asterix": 100_000, "space_invaders": 100_000},
         num_envs_cap=16, min_replay=None, num_evals=50, ensemble_pretrain_steps=500,
         dqn_eps_steps=50_000,
-        # The locomotion tasks' warm-up: the paper's 65,536 random transitions would be two thirds
-        # of a 100k run; 5,120 (320 steps of the 16 envs) is the usual SAC start on these tasks.
+        # The locomotion tasks' warm-up: the paper's 65,536 random transitions would be twice the
+        # run; 5,120 (320 steps of the 16 envs) is the usual SAC start on these tasks.
         min_replay_by_env={"hopper": 5_120, "walker2d": 5_120, "halfcheetah": 5_120},
     ),
     "paper": BudgetSpec("paper", seeds=9, eval_envs=128),
@@ -464,7 +471,7 @@ class Config:
         if self.horizon > 0 and self.expansion in ("critic", "actor"):
             _fail("probes", pr, "None with critic or actor expansion (the probes are of a run that trains "
                                 "no model: H = 0 or Retrace)")
-        for name in ("samples", "particles", "mc_horizon", "gradient_batches", "chunk"):
+        for name in ("samples", "particles", "mc_horizon", "gradient_batches", "chunk", "every"):
             v = getattr(pr, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 _fail(f"probes.{name}", v, "an integer >= 1")
@@ -582,4 +589,6 @@ def describe(config: Config) -> str:
         words.append(f"gamma={config.gamma}")
     if config.target_analysis is not None:
         words.append("+target-analysis")
+    if config.probes is not None:
+        words.append("+probes")
     return " ".join(words) + f" [{config.key}]"

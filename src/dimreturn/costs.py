@@ -34,9 +34,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import contextlib
+import dataclasses
 import math
-import multiprocessing
-import multiprocessing.connection
 import os
 import signal
 import statistics
@@ -79,9 +79,11 @@ class Estimate:
 
 def family(config: Config) -> tuple:
     """What shares one cost line over the horizon: env, agent, method, particles, and the Q3 target
-    analysis the run measures, if any (its size sets its cost; the discount and the seed count
-    change no program's cost per seed)."""
-    return (config.env, config.agent, config.method, config.particles, config.target_analysis)
+    analysis and the Q4/Q5 probes the run measures, if any (their size sets their cost; the
+    discount and the seed count change no program's cost per seed; how often the probes measure
+    does not change what one measurement costs: :func:`_run_s` counts the probed checkpoints)."""
+    probes = None if config.probes is None else dataclasses.replace(config.probes, every=1)
+    return (config.env, config.agent, config.method, config.particles, config.target_analysis, probes)
 
 
 def kind(config: Config) -> tuple:
@@ -90,8 +92,14 @@ def kind(config: Config) -> tuple:
 
 
 def _plain_kind(config: Config) -> tuple:
-    """The kind of ``config``'s agent at H = 0 (no expansion, one particle)."""
+    """The kind of ``config``'s agent at H = 0 (no expansion, one particle); its probes are not part
+    of it (a probe's ``step`` leaves the checkpoint's probes out, so a probed run's serves as well)."""
     return (config.env, config.agent, config.agent, 1, config.target_analysis, 0)
+
+
+def _plain_of(kind_: tuple) -> tuple:
+    """A kind without its probes, to compare with :func:`_plain_kind`."""
+    return kind_[:5] + kind_[6:]
 
 
 @dataclass
@@ -110,13 +118,17 @@ class Probe:
     start_s: float  # init + warm-up (+ pre-training)
     segment_s: list[float]  # each timed segment of advance, evaluation included
     eval_s: float  # one evaluation alone (median)
-    step_s: float  # one vectorised env step with its updates: median segment less eval, per step
+    step_s: float  # one vectorised env step with its updates: median segment less eval (and probes), per step
     compile_cpu_s: float
     start_cpu_s: float
     segment_cpu_s: list[float]
     eval_cpu_s: float
     step_cpu_s: float
     machine: dict = field(default_factory=dict)  # cpu, cores, device, load before, code, date
+    #: The Q4/Q5 probes of one checkpoint alone (median; 0 for a run without): a cost per
+    #: interval, not per step, since a probed run measures them once at each checkpoint.
+    probes_s: float = 0.0
+    probes_cpu_s: float = 0.0
 
     @property
     def cfg(self) -> Config:
@@ -167,9 +179,9 @@ def _machine() -> dict:
 
 def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) -> Probe:
     """Time ``config``'s compile, start, ``segments`` cut intervals and one evaluation alone;
-    ``steps``: env steps of a segment at most (default :data:`SEGMENT_STEPS` of its family)."""
-    import dataclasses
-
+    ``steps``: env steps of a segment at most (default :data:`SEGMENT_STEPS` of its family).
+    With probes, they are also timed alone, once after each segment, and left out of the
+    segments that ended with them (:attr:`Probe.probes_s`)."""
     import jax
 
     from dimreturn.contracts import schedule
@@ -189,8 +201,14 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
     evaluate = jax.jit(train.over_seeds(lambda pair: train.evaluate(*pair)))
     eval_keys = jax.random.split(jax.random.PRNGKey(1), config.seeds)
     jax.block_until_ready(evaluate((rs, eval_keys)))  # compile (not counted: the run's compile has it)
-    segments_, evals = [], []
-    for _ in range(segments):
+    probe_alone = None
+    if train.probes is not None:  # the checkpoint's probes alone, compiled apart as the evaluation is
+        probe_alone = jax.jit(train.over_seeds(
+            lambda s: train.probes.measure(train.agent, s.probe, s.agent, s.norm, s.replay)[1]))
+        jax.block_until_ready(probe_alone(rs))
+    segments_, evals, probed = [], [], []
+    due = []  # per segment: whether it ended with the probes (dimreturn.probes.probed)
+    for i in range(1, segments + 1):
         with _Clock() as segment:
             rs, metrics = advance(rs)
             jax.block_until_ready(metrics)
@@ -198,16 +216,28 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
             jax.block_until_ready(evaluate((rs, eval_keys)))
         segments_.append(segment)
         evals.append(evaluated)
+        if probe_alone is not None:
+            from dimreturn.probes import probed as probed_at
 
-    def per_step(of: str) -> tuple[list[float], float, float]:
+            with _Clock() as clock:
+                jax.block_until_ready(probe_alone(rs))
+            probed.append(clock)
+            due.append(bool(probed_at(config.probes.every, i, real.num_intervals)))
+
+    def per_step(of: str) -> tuple[list[float], float, float, float]:
         times = [getattr(c, of) for c in segments_]
         eval_ = statistics.median(getattr(c, of) for c in evals)
-        counted = times[1:] or times
-        return times, eval_, max(statistics.median(counted) - eval_, 0.0) / steps
+        probes_ = statistics.median(getattr(c, of) for c in probed) if probed else 0.0
+        # each segment less its evaluation and, where it ended with them, the probes
+        net = [t - eval_ - (probes_ if due and due[j] else 0.0) for j, t in enumerate(times)]
+        counted = net[1:] or net
+        return times, eval_, max(statistics.median(counted), 0.0) / steps, probes_
 
-    wall, cpu = per_step("wall"), per_step("cpu")
-    return Probe(config.key, config.to_dict(), steps, compiled.wall, started.wall, *wall,
-                 compiled.cpu, started.cpu, *cpu, machine)
+    (wall_seg, wall_eval, wall_step, wall_probes), (cpu_seg, cpu_eval, cpu_step, cpu_probes) = \
+        per_step("wall"), per_step("cpu")
+    return Probe(config.key, config.to_dict(), steps, compiled.wall, started.wall, wall_seg, wall_eval, wall_step,
+                 compiled.cpu, started.cpu, cpu_seg, cpu_eval, cpu_step, machine,
+                 probes_s=wall_probes, probes_cpu_s=cpu_probes)
 
 
 # ----- the table -----------------------------------------------------------------------------------
@@ -252,7 +282,8 @@ class CostTable:
             return None
         nearest = min(expanded, key=lambda p: abs(p.cfg.horizon - config.horizon))
         points = [(p.cfg.horizon, p.cost("step") / _seed_scale(p.cfg, nearest.cfg)) for p in expanded]
-        plain = by_kind.get(_plain_kind(config))  # the same agent at H = 0: the line's start
+        plain = min((p for k, p in by_kind.items() if _plain_of(k) == _plain_kind(config)),  # the line's start:
+                    key=lambda p: p.cfg.probes is not None, default=None)  # the same agent at H = 0
         if plain is not None:
             points.append((0, plain.cost("step") / _seed_scale(plain.cfg, nearest.cfg)))
         if len(points) < 2:
@@ -283,12 +314,16 @@ def _seed_scale(config: Config, probe_config: Config) -> float:
 
 
 def _run_s(config: Config, probe: Probe, step_s_at_probe_seeds: float) -> float:
+    from dimreturn.probes import probed as probed_at
     from dimreturn.train import schedule
 
     sch = schedule(config)
     scale = _seed_scale(config, probe.cfg)
     start = probe.cost("start") * scale * (sch.warmup_steps / max(schedule(probe.cfg).warmup_steps, 1))
-    return start + sch.num_intervals * scale * (sch.steps_per_interval * step_s_at_probe_seeds + probe.cost("eval"))
+    probed = 0 if config.probes is None else sum(  # the checkpoints that end with the probes
+        bool(probed_at(config.probes.every, i, sch.num_intervals)) for i in range(1, sch.num_intervals + 1))
+    return (start + sch.num_intervals * scale * (sch.steps_per_interval * step_s_at_probe_seeds + probe.cost("eval"))
+            + probed * scale * probe.cost("probes"))
 
 
 def _line(points: Sequence[tuple[float, float]], x: float) -> float:
@@ -342,8 +377,6 @@ def default_estimate(config: Config, table: CostTable | None = None) -> Estimate
     """:func:`estimate` with the committed cost table (or ``table``),
     less the part of the run its checkpoint already holds (:func:`dimreturn.checkpoint.progress`:
     a resumed run trains only its remaining intervals; its compile is counted whole)."""
-    import dataclasses
-
     from dimreturn import checkpoint
 
     whole = estimate(config, table)
@@ -368,52 +401,44 @@ def _probe_worker(config_dict: dict, send, steps: int | None = None) -> None:
 
 
 def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | None = None,
-                    worker: Callable[[dict, Any], None] = _probe_worker,
-                    configs: Sequence[Config] | None = None) -> CostTable:
+                    worker: Callable[[dict, Any], None] | None = None,
+                    configs: Sequence[Config] | None = None, steps: int | None = None) -> CostTable:
     """Probe (``jobs`` at a time, each in its own process) what the table lacks for ``budget``
     (or of ``configs``, in their order). A probe that fails or whose process dies is reported; the
-    others go on. ``worker(config dict, connection)`` runs in the probe's process (a test replaces it)."""
+    others go on. ``worker(config dict, connection)`` runs in the probe's process (a test replaces
+    it; default :func:`_probe_worker` with ``steps``, the env steps of a timed segment at most)."""
+    import functools
+
     from tqdm.auto import tqdm
+
+    from dimreturn.processes import signals_raise, spawned
 
     table = CostTable.load(table_path)
     have = set(table._by_kind())
-    wanted = probe_set(budget_configs(budget)) if configs is None else configs
-    todo = [c for c in wanted if kind(c) not in have][:limit]
-    context = multiprocessing.get_context("spawn")
-    running: dict = {}
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the finally below ends the probes
-    try:
-        with tqdm(total=len(todo), desc=f"cost probes @ {budget}", unit="probe") as bar:
-            while todo or running:
-                while todo and len(running) < jobs:
-                    c = todo.pop(0)
-                    receive, send = context.Pipe(duplex=False)
-                    proc = context.Process(target=worker, args=(c.to_dict(), send), daemon=True)
-                    proc.start()
-                    send.close()
-                    running[proc.sentinel] = (proc, receive, c)
-                for sentinel in multiprocessing.connection.wait(list(running)):
-                    proc, receive, c = running.pop(sentinel)
-                    try:
-                        answer = receive.recv() if receive.poll() else None
-                    except EOFError:  # the probe's process died (killed, out of memory)
-                        answer = None
-                    proc.join()
-                    answer = answer or ("error", f"its process ended without an answer (exit code {proc.exitcode})")
-                    if answer[0] == "ok":
-                        table = CostTable.load(table_path)  # another measure may have written meanwhile
-                        table.add(Probe(**answer[1]))
-                        table.save(table_path)
-                        bar.write(f"probed {_name(c)}: compile {answer[1]['compile_cpu_s']:.0f} s, "
-                                  f"step {answer[1]['step_cpu_s'] * 1e3:.1f} ms, eval {answer[1]['eval_cpu_s']:.2f} s "
-                                  f"(CPU; wall {answer[1]['compile_s']:.0f} s, {answer[1]['step_s'] * 1e3:.1f} ms)")
-                    else:
-                        bar.write(f"FAILED {_name(c)}: {answer[1]}")
-                    bar.update()
-    finally:
-        for proc, _, _ in running.values():  # interrupted: no probe outlives the command
-            proc.terminate()
-            proc.join()
+    if configs is None:
+        from dimreturn.grids import campaign_configs
+
+        wanted = probe_set(budget_configs(budget) + campaign_configs(budget))  # the book's runs, the campaign's
+    else:
+        wanted = configs
+    todo = [c.to_dict() for c in wanted if kind(c) not in have][:limit]
+    worker = worker or functools.partial(_probe_worker, steps=steps)
+    pool = spawned(lambda: todo.pop(0) if todo else None, worker, jobs)
+    with tqdm(total=len(todo), desc=f"cost probes @ {budget}", unit="probe") as bar, \
+            signals_raise(signal.SIGTERM), contextlib.closing(pool):  # interrupted: no probe outlives the command
+        for config_dict, answer, exitcode in pool:
+            c = Config.from_dict(config_dict)
+            answer = answer or ("error", f"its process ended without an answer (exit code {exitcode})")
+            if answer[0] == "ok":
+                table = CostTable.load(table_path)  # another measure may have written meanwhile
+                table.add(Probe(**answer[1]))
+                table.save(table_path)
+                bar.write(f"probed {_name(c)}: compile {answer[1]['compile_cpu_s']:.0f} s, "
+                          f"step {answer[1]['step_cpu_s'] * 1e3:.1f} ms, eval {answer[1]['eval_cpu_s']:.2f} s "
+                          f"(CPU; wall {answer[1]['compile_s']:.0f} s, {answer[1]['step_s'] * 1e3:.1f} ms)")
+            else:
+                bar.write(f"FAILED {_name(c)}: {answer[1]}")
+            bar.update()
     return CostTable.load(table_path)
 
 
@@ -504,13 +529,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--table", default=None, help="cost table (default: book/measured/costs.json)")
     parser.add_argument("--jobs", type=int, default=1, help="probes at a time (measure)")
     parser.add_argument("--limit", type=int, default=None, help="at most this many probes (measure)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="env steps of a timed segment at most (measure; default: SEGMENT_STEPS of the env's "
+                             "family): fewer for programs whose step takes seconds")
     parser.add_argument("--results", default=None, help="results store whose whole runs check the estimates (report)")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs {args.jobs}: allowed: an integer >= 1")
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps {args.steps}: allowed: an integer >= 1")
     path = Path(args.table) if args.table else default_table_path()
     if args.mode == "measure":
-        measure_missing(args.budget, path, args.jobs, args.limit)
+        try:
+            measure_missing(args.budget, path, args.jobs, args.limit, steps=args.steps)
+        except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (processes.Interrupted): the probes are stopped
+            print("dimreturn.costs: interrupted; the probes that finished are in the table", file=sys.stderr)
+            return getattr(interrupt, "status", 130)
         return 0
     text = report(args.budget, CostTable.load(path), args.results)
     out = path.with_suffix(".md")

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 from dimreturn.config import (BUDGET_NAMES, CONTINUOUS_ENVS, CONTINUOUS_METHODS, DISCRETE_ENVS, DQN_HORIZONS,
-                              DQN_METHODS, METHODS, PAPER_HORIZONS, Config, TargetAnalysis)
+                              DQN_METHODS, METHODS, PAPER_HORIZONS, Config, Probes, TargetAnalysis)
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,10 @@ class Scope:
 
     ``cells``, where given, names per env the methods it runs and the horizons of each (an env
     or a method it does not list is not run): the budget keeps the cells of a figure that show
-    its finding, not a rectangle of the paper's grid.
+    its finding, not a rectangle of the paper's grid. ``probes`` names the envs whose plain
+    agent (H = 0) measures the Q4 and Q5 probes (:class:`~dimreturn.config.Probes` at the
+    budget's size) at its checkpoints: that run is the grid's baseline there, and a record of
+    its own.
     """
 
     envs: tuple[str, ...] | None = None
@@ -37,6 +40,7 @@ class Scope:
     gammas: tuple[float, ...] | None = None
     particles: int | None = None  # at most this many particles per target
     cells: Mapping[str, Mapping[str, tuple[int, ...]]] | None = None
+    probes: tuple[str, ...] = ()
 
     def horizons_of(self, env: str, method: str, full: tuple[int, ...]) -> tuple[int, ...]:
         """The horizons this scope keeps for ``method`` on ``env`` (``full``: the grid's)."""
@@ -133,10 +137,12 @@ class Grid:
                             if horizon not in kept:
                                 continue
                             expansion, model = METHODS[method]
+                            probes = Probes.for_budget(budget) if horizon == 0 and env in scope.probes else None
                             c = Config(env=env, agent=agent, expansion=expansion if horizon else "none",
                                        model=model, horizon=horizon,
                                        particles=self.particles_at(budget).get(method, 1) if horizon else 1,
-                                       gamma=gamma, seeds=seeds, budget=budget, target_analysis=analysis)
+                                       gamma=gamma, seeds=seeds, budget=budget, target_analysis=analysis,
+                                       probes=probes)
                             configs.setdefault(c.key, c)
         resolved = dict(envs=envs, methods=methods, horizons=horizons, gammas=gammas, cells=cells)
         return Resolved(self, budget, envs, methods, horizons, gammas, seeds, tuple(configs.values()),
@@ -237,14 +243,46 @@ QUICK_PLATEAU = (0, 1, 3, 5, 10)
 #: quick: the horizons kept where the cost model cuts 3 (the ends of the rise the paper shows).
 QUICK_ENDS = (0, 1, 5)
 
+#: quick: the envs whose plain SAC run measures the Q4/Q5 probes (:class:`~dimreturn.config.Probes`).
+QUICK_PROBED = ("hopper", "halfcheetah", "walker2d")
+
+#: The cells the locomotion campaign trains at quick (the paper's effects live on these tasks:
+#: arXiv 2412.20537, sec. 5), in the order of their priority, cut from the bottom to fit 30
+#: job-hours: ``(grid, env, method, horizons)``. A cell joins the book's quick grids (``_QUICK``
+#: below) once its records are committed, so that a fresh clone's quick book never trains it;
+#: until then the Budgets page lists it as being trained, with its estimated hours
+#: (:func:`campaign_configs`, ``python -m dimreturn.cli campaign``).
+CAMPAIGN: tuple[tuple[str, str, str, tuple[int, ...]], ...] = (
+    ("sac_main", "hopper", "ce-oracle", (0, 1, 3, 5)),  # H = 0 with probes
+    ("sac_main", "hopper", "retrace", (1, 3, 5)),
+    ("sac_main", "halfcheetah", "ce-oracle", (0,)),  # H = 0 with probes: F5's explosion
+    ("sac_main", "hopper", "ce-ensemble", (1, 3)),
+    ("sac_main", "walker2d", "retrace", (0, 3)),  # H = 0 with probes
+    *(("dqn_main", game, method, QUICK_ENDS) for game in ("freeway", "asterix", "space_invaders")
+      for method in ("ce-oracle", "retrace")),
+)
+
+
+def _with_campaign(grid: str, scope: Scope) -> Scope:
+    """``scope`` with the :data:`CAMPAIGN` cells of ``grid`` added (and the probed envs)."""
+    cells = {env: dict(per) for env, per in (scope.cells or {}).items()}
+    if scope.cells is None:  # a rectangle: its cells, spelled out
+        cells = {env: {m: scope.horizons or () for m in DQN_METHODS} for env in scope.envs or ()}
+    for name, env, method, hs in CAMPAIGN:
+        if name == grid:
+            per = cells.setdefault(env, {})
+            per[method] = tuple(sorted(set(per.get(method, ())) | set(hs)))
+    return dataclasses.replace(scope, envs=None, horizons=None, cells=cells, probes=QUICK_PROBED)
+
+
 # What the paper's findings ask of the quick budget, in the order of their priority (critic
-# expansion's plateau on InvertedPendulum first, the Q3 run last) ...
+# expansion's plateau on InvertedPendulum first, the Q3 run last; the campaign's cells after) ...
 _ASKED = {
-    "sac_main": Scope(cells={
+    "sac_main": _with_campaign("sac_main", Scope(cells={
         "inverted_pendulum": {"ce-oracle": QUICK_PLATEAU, "ce-ensemble": QUICK_HORIZONS, "retrace": QUICK_PLATEAU,
                               "ae-oracle": QUICK_HORIZONS, "ae-ensemble": QUICK_HORIZONS},
-        "cartpole_swingup": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS}}),
-    "dqn_main": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_HORIZONS),
+        "cartpole_swingup": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS}})),
+    "dqn_main": _with_campaign("dqn_main", Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_HORIZONS)),
     "ddpg_main": Scope(cells={"inverted_pendulum": {"ce-oracle": QUICK_HORIZONS, "retrace": QUICK_HORIZONS}}),
     "discount": Scope(horizons=(0, 3, 5)),
     "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 3, 5)}}, particles=QUICK_PARTICLES),
@@ -334,6 +372,43 @@ def cut_cells(budget: str = "quick") -> dict[str, list[Config]]:
         asked = dataclasses.replace(grid, scopes={**grid.scopes, budget: scope}).configs(budget)
         out[name] = [c for c in asked if c.key not in kept]
     return out
+
+
+def campaign_configs(budget: str = "quick", *, envs: Iterable[str] | None = None,
+                     methods: Iterable[str] | None = None, horizons: Iterable[int] | None = None) -> list[Config]:
+    """The :data:`CAMPAIGN` runs the book's ``budget`` grids do not keep yet, in the campaign's
+    order of priority (empty at budgets other than quick). ``envs``, ``methods`` (of the
+    expanded runs) and ``horizons`` keep only those of the campaign's; a value it does not
+    have raises :class:`ValueError`."""
+    chosen = {}
+    for axis, values, have in (("envs", envs, [env for _, env, _, _ in CAMPAIGN]),
+                               ("methods", methods, [m for _, _, m, _ in CAMPAIGN]),
+                               ("horizons", horizons, [h for *_, hs in CAMPAIGN for h in hs])):
+        have = list(dict.fromkeys(have))
+        if values is not None:
+            values = [values] if isinstance(values, (str, int)) else list(values)
+            wrong = [v for v in values if v not in have or isinstance(v, bool)]
+            if wrong or not values:
+                raise ValueError(f"campaign: {axis} {', '.join(map(str, wrong)) or '(none)'} not allowed; "
+                                 f"allowed: {', '.join(map(str, have))}")
+        chosen[axis] = values
+    if budget != "quick":
+        return []
+    kept = {c.key for g in GRIDS.values() for c in g.configs(budget)}
+    out: dict[str, Config] = {}
+    for name, env, method, hs in CAMPAIGN:
+        if chosen["envs"] is not None and env not in chosen["envs"]:
+            continue
+        grid = GRIDS[name]
+        cell = Scope(cells={env: {method: hs}}, probes=QUICK_PROBED)
+        for c in dataclasses.replace(grid, scopes={**grid.scopes, budget: cell}).configs(budget):
+            if chosen["horizons"] is not None and c.horizon not in chosen["horizons"]:
+                continue
+            if chosen["methods"] is not None and c.horizon and method not in chosen["methods"]:
+                continue
+            if c.key not in kept:
+                out.setdefault(c.key, c)
+    return list(out.values())
 
 
 def within(grid: Grid, axis: str, values):

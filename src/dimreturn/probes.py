@@ -85,6 +85,12 @@ class ProbeState:
     ensemble_opt: Any
 
 
+def probed(every: int, interval: Any, num_intervals: int) -> Any:
+    """Whether the probes measure at the end of log interval ``interval`` (1-based) of
+    ``num_intervals``: every ``every``-th, and the last. Python ints or traced arrays alike."""
+    return (interval % every == 0) | (interval == num_intervals)
+
+
 def _variant(config: Config, expansion: str, horizon: int, model: str) -> Config:
     """``config`` as the expansion run whose gradient or model a probe reproduces."""
     return dataclasses.replace(config, expansion=expansion, horizon=horizon, model=model, particles=1,

@@ -38,14 +38,11 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import multiprocessing
-import multiprocessing.connection
 import os
 import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +56,7 @@ from dimreturn.config import Config, describe
 from dimreturn.grids import Grid, get_grid
 from dimreturn.costs import default_estimate
 from dimreturn.plan import Estimator, Plan, Queue, hours, plan_deadline
+from dimreturn.processes import Interrupted, signals_raise, spawned  # noqa: F401  (Interrupted: re-exported)
 from dimreturn.records import RunResult
 from dimreturn.store import Quarantined, Store
 
@@ -171,77 +169,14 @@ def _child(task: Task, config: Config, send) -> None:
 
 def _in_subprocesses(queue: Queue, task: Task, jobs: int, store: Store,
                      clock: Callable[[], float]) -> Iterator[Outcome]:
-    """``jobs`` spawned processes at a time, a fresh one per run (JAX state never leaks between
-    runs); a process that dies without an answer (killed, out of memory) fails only its run.
-    A free slot takes the queue's next run at the real clock. Closed early (an interrupt, an
-    error), the generator terminates the processes still running: none outlives the sweep."""
-    context = multiprocessing.get_context("spawn")  # fork and JAX's threads do not mix
-    running = {}
-    try:
-        while True:
-            while len(running) < jobs and (config := queue.take(clock())) is not None:
-                receive, send = context.Pipe(duplex=False)
-                process = context.Process(target=_child, args=(task, config, send), daemon=True)
-                process.start()
-                send.close()
-                running[process.sentinel] = (process, receive, config)
-            if not running:
-                return
-            for sentinel in multiprocessing.connection.wait(list(running)):
-                process, receive, config = running.pop(sentinel)
-                try:
-                    outcome = receive.recv() if receive.poll() else None
-                except EOFError:
-                    outcome = None
-                process.join()
-                receive.close()
-                yield outcome or _failed(store, config, f"worker process died with exit code {process.exitcode}")
-    finally:
-        for process, _, _ in running.values():
-            process.terminate()
-        for process, receive, _ in running.values():
-            process.join(10)
-            if process.is_alive():
-                process.kill()
-                process.join()
-            receive.close()
-
-
-class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM, raised in the main thread by :func:`signals_raise`. A KeyboardInterrupt,
-    so that whatever cleans up after Ctrl-C cleans up after either; ``status`` is the exit status
-    the command returns (128 + the signal: 130 for SIGINT, 143 for SIGTERM)."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.status = 128 + signum
-
-
-@contextlib.contextmanager
-def signals_raise(*signals: int, before: Callable[[int], None] | None = None) -> Iterator[None]:
-    """Within: each of ``signals`` raises :class:`Interrupted`, after ``before(signum)`` if given,
-    so that the ``finally`` blocks below stop what was started (by default SIGTERM ends a
-    process at once and its workers run on, adopted by init). A signal the process ignores
-    (``nohup``, a background job) stays ignored. Python handles signals in the main thread
-    only; elsewhere a no-op."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        if before is not None:
-            before(signum)
-        raise Interrupted(signum)
-
-    previous = {s: signal.getsignal(s) for s in signals}
-    for s, old in previous.items():
-        if old is not signal.SIG_IGN:
-            signal.signal(s, handler)
-    try:
-        yield
-    finally:
-        for s, old in previous.items():
-            signal.signal(s, old if old is not None else signal.SIG_DFL)
+    """``jobs`` runs at a time, each in a fresh spawned process (:func:`dimreturn.processes.spawned`);
+    a process that dies without an answer (killed, out of memory) fails only its run. A free slot
+    takes the queue's next run at the real clock. Closed early (an interrupt, an error), no
+    process outlives the sweep."""
+    pool = spawned(lambda: queue.take(clock()), functools.partial(_child, task), jobs)
+    with contextlib.closing(pool):
+        for config, outcome, exitcode in pool:
+            yield outcome or _failed(store, config, f"worker process died with exit code {exitcode}")
 
 
 class ClusterTask:

@@ -318,10 +318,6 @@ class Train:
             rs = rs.replace(key=key)
             metrics.update(target_analysis.measure(self.agent, Oracle(self.env), rs.agent, rs.norm, rs.replay, k,
                                                    self.config.target_analysis, self.config.gamma))
-        if self.probes is not None:  # Q4 and Q5: the expansion's targets and gradients at this checkpoint
-            probe, found = self.probes.measure(self.agent, rs.probe, rs.agent, rs.norm, rs.replay)
-            rs = rs.replace(probe=probe)
-            metrics.update(found)
         metrics["step"] = rs.step
         return rs, metrics
 
@@ -335,8 +331,32 @@ class Train:
         return self.over_seeds(lambda k: self.warmup(self.init(k)))(keys)
 
     def advance(self, rs: RunnerState) -> tuple[RunnerState, dict]:
-        """One log interval of all seeds; metrics ``{name: [seeds]}``."""
-        return self.over_seeds(self.interval)(rs)
+        """One log interval of all seeds; metrics ``{name: [seeds]}``. With probes, the interval
+        ends with them where :func:`dimreturn.probes.probed` says so (NaN columns elsewhere)."""
+        rs, metrics = self.over_seeds(self.interval)(rs)
+        if self.probes is not None:
+            rs, found = self._checkpoint_probes(rs)
+            metrics = {**metrics, **found}
+        return rs, metrics
+
+    def _checkpoint_probes(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        """Q4 and Q5: the expansion's targets and gradients at this checkpoint, of all seeds. The
+        seeds step in lockstep, so the interval just ended is seed 0's; the test is outside the
+        seeds' ``vmap``, so ``lax.cond`` skips the probes' computation where they are not due."""
+        from dimreturn.probes import probed
+
+        def measure(rs):
+            probe, found = self.over_seeds(
+                lambda s: self.probes.measure(self.agent, s.probe, s.agent, s.norm, s.replay))(rs)
+            return rs.replace(probe=probe), found
+
+        def skip(rs):
+            shapes = jax.eval_shape(measure, rs)[1]
+            return rs, {k: jnp.full(v.shape, jnp.nan, v.dtype) for k, v in shapes.items()}
+
+        sch, n = self.schedule, self.config.num_envs
+        interval = (rs.step[0] - sch.warmup_steps * n) // (sch.steps_per_interval * n)
+        return jax.lax.cond(probed(self.config.probes.every, interval, sch.num_intervals), measure, skip, rs)
 
     def over_seeds(self, f):
         """``f`` of one seed, over the leading seed axis of its argument and results: ``vmap``;

@@ -80,6 +80,7 @@ from rliable import library as rly
 
 from dimreturn.analysis import intervals as iv
 from dimreturn.config import CONTINUOUS_METHODS
+from dimreturn.config import parse_method
 
 #: Columns that identify a run when a table has no ``key`` column.
 RUN_COLUMNS = ("env", "agent", "expansion", "model", "horizon", "particles", "gamma", "budget", "method")
@@ -171,7 +172,7 @@ def interval_estimate(scores: np.ndarray | Sequence[np.ndarray], statistic: Call
 # ----- selecting runs ----------------------------------------------------------------------
 def method_agent(method: str) -> str:
     """The agent of a method label: 'sac-ce-oracle' -> 'sac', 'dqn-retrace' -> 'dqn'."""
-    return method.split("-")[0]
+    return parse_method(method)[0]
 
 
 def default_baseline(agent: str) -> dict[str, Any]:
@@ -281,7 +282,8 @@ class RunCurves:
         return vals, x[None, :] <= self.last_alive[:, None]
 
 
-def _check_rule(diverged: str, allowed=DIVERGED_RULES) -> None:
+def check_rule(diverged: str, allowed=DIVERGED_RULES) -> None:
+    """Raise :class:`ValueError` unless ``diverged`` (how a diverged seed counts) is one of ``allowed``."""
     if diverged not in allowed:
         raise ValueError(f"diverged = {diverged!r}; allowed: {', '.join(allowed)}")
 
@@ -318,7 +320,7 @@ def normalization_constants(table: pd.DataFrame, agent: str = "sac", *, baseline
     """Per env: ``C_env = max over logged steps t of IQM over seeds of metric[seed, t]`` of the
     baseline run (default: ``agent`` at H = 0). Raises when an env's baseline matches several
     runs, or when ``C_env <= 0`` or is not finite."""
-    _check_rule(diverged, ("zero", "last"))
+    check_rule(diverged, ("zero", "last"))
     rows = baseline_rows(table, agent, baseline)
     if rows.empty:
         raise ValueError(f"no baseline rows ({baseline or default_baseline(agent)}) in the table")
@@ -382,7 +384,7 @@ def run_curves(table: pd.DataFrame, methods: Sequence[str] | None = None, *,
     """Every (env, method, H) run of the methods' families as seed x step matrices on the env's
     step grid (the union of logged steps in that env), filled after divergence by ``diverged``;
     divided by ``C_env`` when ``normalized``. Seeds: every seed id logged in the env."""
-    _check_rule(diverged)
+    check_rule(diverged)
     methods = list(methods) if methods is not None else (present_methods(table) or
                                                          sorted(table["agent"].unique()))
     fam = with_baseline(table, methods, baseline)
@@ -474,7 +476,7 @@ def aggregate_curves(table: pd.DataFrame, methods: Sequence[str] | None = None, 
 
     Columns: method, horizon, progress (% of budget), iqm, lo, hi, alive (fraction of (seed,
     env) pairs alive), n_envs, n_seeds, complete (the cell covers every env of its method)."""
-    _check_rule(diverged, ("zero", "last"))
+    check_rule(diverged, ("zero", "last"))
     curves = run_curves(table, methods, metric=metric, normalized=True, baseline=baseline,
                         diverged=diverged, envs=envs, horizons=horizons)
     if not curves:
@@ -575,7 +577,7 @@ def score_matrices(table: pd.DataFrame, methods: Sequence[str] | None = None, *,
     """(method, H) -> (its envs, the (seeds, envs) end-of-training scores of :func:`end_scores`,
     whether it covers every env of its method), over the method's envs ("The same envs at every
     H" above)."""
-    _check_rule(diverged, ("zero", "last"))
+    check_rule(diverged, ("zero", "last"))
     curves = run_curves(table, methods, metric=metric, normalized=True, baseline=baseline, diverged=diverged,
                         envs=envs)
     out = {}
@@ -593,7 +595,7 @@ _SCALAR_COLUMNS = ["method", "horizon", "estimate", "score", "score_lo", "score_
 
 def _scalar_statistic(table, methods, paper_fn, seed_fn, name, *, confidence, baseline, metric, diverged, budget,
                       across, envs, horizons, per_env, **kwargs) -> pd.DataFrame:
-    _check_rule(diverged, ("zero", "last"))
+    check_rule(diverged, ("zero", "last"))
     if across not in _ACROSS:
         raise ValueError(f"across = {across!r}; allowed: {', '.join(_ACROSS)}")
     curves = run_curves(table, methods, metric=metric, normalized=True, baseline=baseline,
@@ -708,7 +710,7 @@ def final_performance_gap(table: pd.DataFrame, oracle: str, ensemble: str, *, co
     method), each normalized by its own table's baseline.
 
     Columns: horizon, estimate, lo, hi, paper, spread, components, n_envs, n_seeds."""
-    _check_rule(diverged, ("zero", "last"))
+    check_rule(diverged, ("zero", "last"))
     kw = dict(metric=metric, normalized=True, baseline=baseline, diverged=diverged, envs=envs)
     first = run_curves(table, [oracle], **kw)
     second = run_curves(table if other is None else other, [ensemble], **kw)

@@ -40,7 +40,8 @@ import pandas as pd
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
-from dimreturn.analysis.labels import method_label
+from dimreturn.analysis.labels import FAILS, HOLDS, UNSETTLED, method_label
+from dimreturn.config import parse_method
 
 #: Comparisons of :func:`improvement_table`: against H = 0 and against the previous H of the grid.
 COMPARISONS = ("over H=0", "over previous H")
@@ -59,7 +60,7 @@ def final_scores(table: pd.DataFrame, methods: Sequence[str] | None = None, *, b
     first step of the window it averages. Diverged seeds follow ``diverged``.
 
     Columns: env, method, horizon, key, step, seed, score."""
-    ag._check_rule(diverged, ("zero", "last"))
+    ag.check_rule(diverged, ("zero", "last"))
     frames = []
     for rc in ag.run_curves(table, methods, metric=metric, normalized=True, baseline=baseline,
                             diverged=diverged, envs=envs, horizons=horizons):
@@ -271,21 +272,21 @@ def cost_table(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str]
 
 # ----- where it stops ---------------------------------------------------------------------------
 def _paper_verdict(method: str, grid: Sequence[int], saturating: int, degrades: bool) -> tuple[str, str]:
-    """(the paper's claim for ``method``, 'agrees' | 'disagrees' | 'cannot tell') -- see
+    """(the paper's claim for ``method``, HOLDS | FAILS | UNSETTLED) -- see
     :func:`saturating_horizon`."""
     longest = max(grid)
-    kind = method.split("-")[1] if "-" in method else ""
+    expansion = parse_method(method)[1]
     if ag.method_agent(method) == "dqn":
-        return "no gain from longer horizons", ("agrees" if saturating == 0 else "disagrees")
-    if kind == "ae":
+        return "no gain from longer horizons", (HOLDS if saturating == 0 else FAILS)
+    if expansion == "actor":
         claim = "stops before H = 5, or gets worse for long horizons"
         if degrades or saturating < min(longest, PAPER_PEAK):
-            return claim, "agrees"
-        return claim, ("cannot tell" if saturating == longest and longest <= PAPER_PEAK else "disagrees")
+            return claim, HOLDS
+        return claim, (UNSETTLED if saturating == longest and longest <= PAPER_PEAK else FAILS)
     claim = "stops by about H = 5"
     if saturating < longest:
-        return claim, ("agrees" if saturating <= PAPER_PEAK else "disagrees")
-    return claim, ("disagrees" if longest > PAPER_PEAK else "cannot tell")
+        return claim, (HOLDS if saturating <= PAPER_PEAK else FAILS)
+    return claim, (FAILS if longest > PAPER_PEAK else UNSETTLED)
 
 
 def _difference(x: tuple[list[str], np.ndarray, bool], y: tuple[list[str], np.ndarray, bool],
@@ -311,10 +312,10 @@ def saturating_horizon(table: pd.DataFrame, methods: Sequence[str] | None = None
     point estimate (``*_estimate``).
 
     ``claim`` and ``verdict`` compare with the paper (section 3): for critic expansion and
-    Retrace "stops by about H = 5" (agrees when the saturating H is at most 5 and below the
-    grid's longest; cannot tell when it is the longest and that is at most 5); for actor
-    expansion "stops before H = 5, or gets worse for long horizons" (agrees when it degrades or
-    saturates below min(5, longest)); for DQN "no gain from longer horizons" (agrees when the
+    Retrace "stops by about H = 5" (holds when the saturating H is at most 5 and below the
+    grid's longest; not settled when it is the longest and that is at most 5); for actor
+    expansion "stops before H = 5, or gets worse for long horizons" (holds when it degrades or
+    saturates below min(5, longest)); for DQN "no gain from longer horizons" (holds when the
     saturating H is 0).
 
     Columns: env, method, horizons, best, best_estimate, best_score, best_lo, best_hi, saturating,

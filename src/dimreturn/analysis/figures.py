@@ -27,7 +27,7 @@ from matplotlib.lines import Line2D
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond
 from dimreturn.analysis.labels import ENV_ORDER, env_label, method_label  # noqa: F401  (re-exported)
-from dimreturn.config import ENV_LABELS, PAPER_HORIZONS
+from dimreturn.config import ENV_LABELS, PAPER_HORIZONS, parse_method
 
 #: Okabe-Ito, the colour-blind-safe qualitative palette, for series that are not horizons.
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#F0E442", "#000000")
@@ -580,7 +580,7 @@ def discount_ablation(table: pd.DataFrame, method: str = "sac-ce-oracle", env: s
             ax.xaxis.set_major_formatter(ticker.FuncFormatter(_steps_fmt))
             ax.xaxis.set_major_locator(ticker.MaxNLocator(4))
         axes[0, 0].set_ylabel(f"IQM return ({int(coverage * 100)}% IPR)")
-        _legend(fig, horizons, method.split("-")[0])
+        _legend(fig, horizons, parse_method(method)[0])
     return _finish(fig, title if title is not None else f"{method_label(method)} on {env_label(env)}: discount ablation")
 
 

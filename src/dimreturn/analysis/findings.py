@@ -31,18 +31,15 @@ import pandas as pd
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
-from dimreturn.analysis.labels import env_label, method_label
+from dimreturn.analysis.labels import (FAILS, HOLDS, UNMEASURED, UNSETTLED, VERDICTS,  # noqa: F401  (re-exported)
+                                      ci, env_label, method_label, num)
 
-HOLDS, FAILS, UNSETTLED, UNMEASURED = "holds", "does not hold", "not settled", "not measured"
-VERDICTS = (HOLDS, FAILS, UNSETTLED, UNMEASURED)
 #: What "only marginally" and "matches" allow, in normalized return (the baseline's best IQM is 1).
 MARGIN = 0.1
 #: The shortest horizon at which the paper sees actor-expansion gradients grow (HalfCheetah, oracle).
 LONG_HORIZON = 3
 #: The horizon the paper's claim puts the saturation at (:data:`dimreturn.analysis.beyond.PAPER_PEAK`).
 PAPER_PEAK = 5
-#: The saturating-horizon table's verdicts (:func:`dimreturn.analysis.beyond.saturating_horizon`).
-_FROM_SATURATION = {"agrees": HOLDS, "disagrees": FAILS, "cannot tell": UNSETTLED}
 
 
 @dataclass(frozen=True)
@@ -68,12 +65,8 @@ class Finding:
         return text + (f" *What would settle it:* {self.settle}" if self.verdict == UNSETTLED and self.settle else "")
 
 
-def _num(x: float) -> str:
-    return f"{x:.3g}" if np.isfinite(x) else "n/a"
-
-
 def _ci(estimate: float, lo: float, hi: float) -> str:
-    return f"{_num(estimate)} (95 % CI {_num(lo)} to {_num(hi)})"
+    return ci(lo, hi, estimate)
 
 
 def _seeds(spread: float, components: float, estimate: float, bounds: Sequence[float], n_now: int,
@@ -127,19 +120,18 @@ def stops_with_horizon(saturation: pd.DataFrame, method: str, claim: str) -> Fin
     per_env = rows[rows["env"] != "all"]
     grid = sorted({int(h) for hs in per_env["horizons"] for h in hs.split(", ")})
     whole = len(overall) and overall["horizons"].iloc[0] == ", ".join(map(str, grid))
-    verdict = (_FROM_SATURATION[overall["verdict"].iloc[0]] if whole
-               else _combine(_FROM_SATURATION[v] for v in per_env["verdict"]))
+    verdict = overall["verdict"].iloc[0] if whole else _combine(per_env["verdict"])
     parts = []
     for r in rows.itertuples():
         place = "over all envs" if r.env == "all" else env_label(r.env)
         parts.append(f"{place}: saturating H = {r.saturating} of H = {r.horizons}, best H = {r.best} at "
                      f"{_ci(r.best_score, r.best_lo, r.best_hi)} in end-of-training score (the paper's "
-                     f"statistic: {_num(r.best_estimate)})" + (", longest H below the best (interval of the "
+                     f"statistic: {num(r.best_estimate)})" + (", longest H below the best (interval of the "
                                                               "difference below 0)" if r.degrades else ""))
     why = (f" The aggregate covers only the horizons every env ran (H = {overall['horizons'].iloc[0]}), so the "
            f"verdict combines the envs'." if len(overall) and not whole else "")
     short = sorted({env_label(r.env) if r.env != "all" else "over all envs" for r in rows.itertuples()
-                    if r.verdict == "cannot tell"})
+                    if r.verdict == UNSETTLED})
     settle = (f"not more seeds but a longer grid: the return still rises at the longest H ({', '.join(short)}), "
               f"so only horizons past H = {PAPER_PEAK} can show where it stops." if short else "")
     seeds_now = int(rows["n_seeds"].min()) if "n_seeds" in rows else None
@@ -154,7 +146,7 @@ def _gap_verdicts(gap: pd.DataFrame, holds, fails, bounds: Sequence[float]):
     for r in gap.itertuples():
         v = HOLDS if holds(r) else FAILS if fails(r) else UNSETTLED
         verdicts.append(v)
-        parts.append(f"H = {int(r.horizon)}: {_ci(r.estimate, r.lo, r.hi)} (the paper's statistic: {_num(r.paper)})")
+        parts.append(f"H = {int(r.horizon)}: {_ci(r.estimate, r.lo, r.hi)} (the paper's statistic: {num(r.paper)})")
         if v == UNSETTLED:
             unsettled.append((f"H = {int(r.horizon)}",
                               *_seeds(r.spread, r.components, r.estimate, bounds, int(r.n_seeds))))
@@ -177,7 +169,7 @@ def model_accuracy(gap: pd.DataFrame, kind: str = "CE", margin: float = MARGIN) 
         return Finding(claim, UNMEASURED, f"No H at which both {kind} (oracle) and {kind} (NN) ran.")
     verdicts, text, unsettled = _gap_verdicts(gap, lambda r: r.hi <= margin, lambda r: r.lo > margin, [margin])
     seeds, settle = _settled_by(unsettled)
-    return Finding(claim, _combine(verdicts), f"Oracle minus NN, {_GAP_HOW} {_num(margin)}: {text}.", settle, seeds,
+    return Finding(claim, _combine(verdicts), f"Oracle minus NN, {_GAP_HOW} {num(margin)}: {text}.", settle, seeds,
                    int(gap["n_seeds"].min()))
 
 
@@ -197,11 +189,11 @@ def retrace_matches_model(gap: pd.DataFrame, seconds: Mapping[int, tuple[float, 
     verdicts, text, unsettled = _gap_verdicts(gap, lambda r: r.lo >= -margin, lambda r: r.hi < -margin, [-margin])
     cost = ""
     for what, pairs in (("Time per seed-transition", seconds), ("FLOPs per update", flops)):
-        ratios = [f"×{_num(ce / rt)} at H = {h}" for h, (rt, ce) in sorted((pairs or {}).items()) if rt > 0]
+        ratios = [f"×{num(ce / rt)} at H = {h}" for h, (rt, ce) in sorted((pairs or {}).items()) if rt > 0]
         if ratios:
             cost += f" {what}, CE (NN) over Retrace: " + ", ".join(ratios) + "."
     seeds, settle = _settled_by(unsettled)
-    return Finding(claim, _combine(verdicts), f"Retrace minus CE (NN), {_GAP_HOW} {_num(margin)}: {text}.{cost}",
+    return Finding(claim, _combine(verdicts), f"Retrace minus CE (NN), {_GAP_HOW} {num(margin)}: {text}.{cost}",
                    settle, seeds, int(gap["n_seeds"].min()))
 
 
@@ -412,7 +404,7 @@ def particles_same_return(gap: pd.DataFrame, margin: float = MARGIN) -> Finding:
         parts.append(f"{label}, {text}")
         unsettled += [(f"{label} {where}", n, sentence) for where, n, sentence in open_]
     seeds, settle = _settled_by(unsettled)
-    return Finding(claim, _combine(verdicts), f"Particles minus one particle, {_GAP_HOW} ±{_num(margin)}: "
+    return Finding(claim, _combine(verdicts), f"Particles minus one particle, {_GAP_HOW} ±{num(margin)}: "
                    + "; ".join(parts) + ".", settle, seeds, int(gap["n_seeds"].min()))
 
 

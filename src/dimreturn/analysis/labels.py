@@ -1,9 +1,19 @@
-"""Names for readers: the paper's spelling of envs and methods, shared by figures, tables and the
-verdicts' prose (so that code deciding a verdict needs no plotting library)."""
+"""Names and numbers for readers: the paper's spelling of envs and methods, and how a number and
+its interval are written, shared by figures, tables and the verdicts' prose (so that code
+deciding a verdict needs no plotting library, and every page writes a number the same way)."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from dimreturn.config import ENV_LABELS, parse_method
+
+#: The words of every verdict on a claim of the paper (:mod:`dimreturn.analysis.findings`, the
+#: saturating-horizon table of :mod:`dimreturn.analysis.beyond`): the run's evidence supports it,
+#: contradicts it, cannot decide it (its intervals overlap, or the grid is too short), or lacks
+#: the measurement.
+HOLDS, FAILS, UNSETTLED, UNMEASURED = "holds", "does not hold", "not settled", "not measured"
+VERDICTS = (HOLDS, FAILS, UNSETTLED, UNMEASURED)
 
 #: The envs in the paper's order.
 ENV_ORDER = tuple(ENV_LABELS)
@@ -26,3 +36,17 @@ def method_label(method: str, agent: bool = True) -> str:
     if model is not None:
         out += f" ({_MODEL.get(model, model)})"
     return out
+
+
+def num(x: float | None, digits: int = 3) -> str:
+    """A number in prose: 3 significant digits, 'n/a' for None or NaN."""
+    if x is None or not np.isfinite(x):
+        return "n/a"
+    return f"{x:.{digits}g}"
+
+
+def ci(lo: float, hi: float, estimate: float | None = None) -> str:
+    """An interval in prose, '95 % CI 1.2 to 3.4' (after the estimate where given: '2.1 (95 % CI 1.2
+    to 3.4)'). Every interval of the book is a 95 % one (:mod:`dimreturn.analysis.intervals`)."""
+    text = f"95 % CI {num(lo)} to {num(hi)}"
+    return text if estimate is None else f"{num(estimate)} ({text})"

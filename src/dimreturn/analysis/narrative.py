@@ -14,18 +14,11 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from dimreturn.analysis.labels import env_label, method_label
-
-
-def num(x: float, digits: int = 3) -> str:
-    """A number in prose: 3 significant digits, 'n/a' for NaN."""
-    if x is None or not np.isfinite(x):
-        return "n/a"
-    return f"{x:.{digits}g}"
+from dimreturn.analysis.labels import FAILS, HOLDS, UNSETTLED, ci, env_label, method_label, num  # noqa: F401
 
 
 def _ci(row) -> str:
-    return f"{num(row['estimate'])} (CI {num(row['lo'])} to {num(row['hi'])})"
+    return ci(row["lo"], row["hi"], row["estimate"])
 
 
 def _bullets(lines: Sequence[str]) -> str:
@@ -66,15 +59,15 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
         if 0 in d.index and np.isfinite(best["gain"]):
             where = ("above the baseline" if best["gain_lo"] > 0 else "below the baseline" if best["gain_hi"] < 0
                      else "not told apart from the baseline")
-            versus = (f"; minus H=0's {num(d.loc[0, 'score'])}: {num(best['gain'])} (CI {num(best['gain_lo'])} to "
-                      f"{num(best['gain_hi'])}), {where}")
+            versus = (f"; minus H=0's {num(d.loc[0, 'score'])}: {num(best['gain'])} "
+                      f"({ci(best['gain_lo'], best['gain_hi'])}), {where}")
         else:
             versus = "; no baseline in the table"
         steps = [f"H={a}→{b}: {float(d.loc[b, 'estimate'] - d.loc[a, 'estimate']):+.3g}"
                  for a, b in zip(d.index[:-1], d.index[1:])]
         lines.append(f"**{method_label(method, agent=False)}**: best at H={best_h} with {num(best['estimate'])}; its "
-                     f"end-of-training score {num(best['score'])} (CI {num(best['score_lo'])} to "
-                     f"{num(best['score_hi'])}){versus}. Longest horizon H={int(exp.index.max())}: "
+                     f"end-of-training score {num(best['score'])} ({ci(best['score_lo'], best['score_hi'])}){versus}. "
+                     f"Longest horizon H={int(exp.index.max())}: "
                      f"{num(exp['estimate'].iloc[-1])}. Change per step of the grid: {', '.join(steps)}.{partial}")
         if (exp["gain_lo"] > 0).any():
             above.append(method_label(method, agent=False))
@@ -157,7 +150,7 @@ def particles_vs_single(single: pd.DataFrame, several: pd.DataFrame, gap: pd.Dat
         for _, r in d.sort_values("horizon").iterrows():
             parts.append(f"H={int(r['horizon'])}: {num(r['estimate_1'])} → {num(r['estimate_p'])}; end-of-training "
                          f"score {num(r['score_1'])} → {num(r['score_p'])}, difference {num(r['estimate'])} "
-                         f"(CI {num(r['lo'])} to {num(r['hi'])})")
+                         f"({ci(r['lo'], r['hi'])})")
             better += bool(r["lo"] > 0)
         lines.append(f"**{method_label(method, agent=False)}** (1 particle → several): {', '.join(parts)}")
     head = (f"In {better} of {len(merged)} (method, H) pairs the runs with particles score above those without: "
@@ -262,7 +255,7 @@ def compounding_error(curves: pd.DataFrame, gaps: dict[str, pd.DataFrame], agent
         if gap.empty:
             continue
         zero = [int(r["horizon"]) for _, r in gap.iterrows() if r["lo"] <= 0 <= r["hi"]]
-        parts = ", ".join(f"H={int(r['horizon'])}: {num(r['estimate'])} (CI {num(r['lo'])} to {num(r['hi'])})"
+        parts = ", ".join(f"H={int(r['horizon'])}: {num(r['estimate'])} ({ci(r['lo'], r['hi'])})"
                           for _, r in gap.iterrows())
         lines.append(f"{name} oracle − NN end-of-training score: {parts}; the interval of the difference includes "
                      f"0 at {len(zero)} of {len(gap)} horizons.")
@@ -304,8 +297,8 @@ def computation_times(table: pd.DataFrame) -> str:
 
 def saturating_horizon(stats: pd.DataFrame) -> str:
     """Where the return stops (:func:`dimreturn.analysis.beyond.saturating_horizon`) in words: per
-    method, the saturating H in each env (and aggregated over envs), and where this run agrees
-    with the paper's claim and where it does not."""
+    method, the saturating H in each env (and aggregated over envs), and where the paper's claim
+    holds in this run and where it does not."""
     from dimreturn.analysis import beyond
 
     if stats.empty:
@@ -317,11 +310,11 @@ def saturating_horizon(stats: pd.DataFrame) -> str:
         for r in d.itertuples():
             place = "aggregated over envs" if r.env == beyond.ALL_ENVS else env_label(r.env)
             text = f"{place}: H={r.saturating} ({num(r.saturating_score)}"
-            text += (f"; best H={r.best}: {num(r.best_score)}, CI {num(r.best_lo)} to {num(r.best_hi)})"
-                     if r.best != r.saturating else f", the best; CI {num(r.best_lo)} to {num(r.best_hi)})")
+            text += (f"; best H={r.best}: {num(r.best_score)}, {ci(r.best_lo, r.best_hi)})"
+                     if r.best != r.saturating else f", the best; {ci(r.best_lo, r.best_hi)})")
             if r.degrades:
-                text += (f", H={r.longest} below the best ({num(r.longest_score)}; difference CI {num(r.longest_lo)} "
-                         f"to {num(r.longest_hi)})")
+                text += (f", H={r.longest} below the best ({num(r.longest_score)}; difference "
+                         f"{ci(r.longest_lo, r.longest_hi)})")
             parts.append(f"{text} — {r.verdict}")
         lines.append(f"**{method_label(method, agent=False)}** (paper: {d['claim'].iloc[0]}; H = "
                      f"{d['horizons'].iloc[0]}): " + "; ".join(parts) + ".")
@@ -330,16 +323,16 @@ def saturating_horizon(stats: pd.DataFrame) -> str:
     head = (f"The saturating horizon is the smallest H that the best H does not beat: the "
             f"{int(confidence * 100)} % interval of the difference of their end-of-training scores (IQM over seeds, "
             f"mean over envs; the numbers in brackets) reaches 0 (H = 0 counts: then no horizon is told apart from the "
-            f"baseline). Against the paper's claim, per env this run agrees in {count.get('agrees', 0)} of "
-            f"{len(per_env)} (env, method) pairs, disagrees in {count.get('disagrees', 0)}"
-            f" and cannot tell in {count.get('cannot tell', 0)}.")
+            f"baseline). Against the paper's claim, per env it holds in {count.get(HOLDS, 0)} of "
+            f"{len(per_env)} (env, method) pairs, does not hold in {count.get(FAILS, 0)}"
+            f" and is not settled in {count.get(UNSETTLED, 0)}.")
     disagree = [f"{method_label(r.method, agent=False)} on {env_label(r.env)} (H={r.saturating})"
-                for r in per_env.itertuples() if r.verdict == "disagrees"]
+                for r in per_env.itertuples() if r.verdict == FAILS]
     if disagree:
-        head += " It disagrees for " + ", ".join(disagree) + "."
-    short = stats[stats["verdict"] == "cannot tell"]
+        head += " It does not hold for " + ", ".join(disagree) + "."
+    short = stats[stats["verdict"] == UNSETTLED]
     if len(short):
-        head += (f" 'Cannot tell': the return still rises at the grid's longest H "
+        head += (f" Not settled: the return still rises at the grid's longest H "
                  f"({', '.join(map(str, sorted(set(short['longest']))))}), not beyond H = {beyond.PAPER_PEAK}, so "
                  f"this grid cannot show where it stops.")
     return head + "\n\n" + _bullets(lines)

@@ -66,8 +66,8 @@ def learning_curves(
     """
     rng = np.random.default_rng(rng_seed)
     rows = []
-    agents = list(dict.fromkeys(m.split("-")[0] for m in methods))
-    runs = [(a, a) for a in agents] + [(m, m.split("-")[0]) for m in methods]
+    agents = list(dict.fromkeys(parse_method(m)[0] for m in methods))
+    runs = [(a, a) for a in agents] + [(m, parse_method(m)[0]) for m in methods]
     for env in envs:
         preset = ENV_PRESETS.get(env)
         total = (total_steps or {}).get(env, preset.total_steps if preset else 10_000)
@@ -155,7 +155,7 @@ def computation_records(envs=("inverted_pendulum", "hopper", "walker2d", "halfch
     rows = []
     for env in envs:
         b = base.get(env, 600.0)
-        rows.append(dict(env=env, method=methods[0].split("-")[0], horizon=0, run_s=b,
+        rows.append(dict(env=env, method=parse_method(methods[0])[0], horizon=0, run_s=b,
                          compile_s=10.0, seeds=seeds, device=device))
         for m in methods:
             _, expansion, _ = parse_method(m)

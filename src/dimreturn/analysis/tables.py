@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from dimreturn.analysis.labels import method_label
-from dimreturn.config import CONTINUOUS_ENVS, ENV_LABELS, ENV_PRESETS, TIME_TABLE_METHODS, Config
+from dimreturn.config import CONTINUOUS_ENVS, ENV_LABELS, ENV_PRESETS, TIME_TABLE_METHODS, Config, parse_method
 
 #: The paper's env groups of tab:computation_times (Hopper and Walker2d share a row group).
 ENV_GROUPS = {
@@ -151,13 +151,13 @@ def computation_time_table(records: pd.DataFrame, *, include_compile: bool = Fal
     if per_seed:
         r["seconds"] = r["seconds"] / r["seeds"]
     r["group"] = r["env"].map(lambda e: groups.get(e, e))
-    r["agent"] = r["method"].str.split("-").str[0]
+    r["agent"] = r["method"].map(lambda m: parse_method(m)[0])
     base = r[r["horizon"] == 0]
     exp = r[r["horizon"] > 0]
     # The baseline belongs to every method of its agent.
     rows = [exp]
     for method in exp["method"].unique():
-        agent = method.split("-")[0]
+        agent = parse_method(method)[0]
         b = base[(base["agent"] == agent) & (base["method"] == agent)]
         rows.append(b.assign(method=method))
         own = base[base["method"] == method]
@@ -174,7 +174,7 @@ def computation_time_table(records: pd.DataFrame, *, include_compile: bool = Fal
         if idx.name == "group":
             return idx.map(lambda v: order.get(v, len(order)))
         if idx.name == "method":  # the paper's order: CE, AE, Retrace
-            return idx.map(lambda v: (v.split("-")[0], method_rank.get(v.split("-", 1)[-1], 99), v))
+            return idx.map(lambda v: (parse_method(v)[0], method_rank.get(v.split("-", 1)[-1], 99), v))
         return idx
     table = table.sort_index(key=sort_key)
     table.index = table.index.set_levels(

@@ -22,7 +22,7 @@ Jupyter Book.
 
 from dimreturn.book.chapters import CHAPTER_BY_NAME, CHAPTERS, Chapter, figures_dir, resolve, root
 from dimreturn.book.page import Page, RunsFailed, provenance_lines, setup
-from dimreturn.book.tables import budget_summary, budget_table, cut_table, grid_table, steps_table
+from dimreturn.book.tables import budget_summary, budget_table, campaign_table, cut_table, grid_table, steps_table
 
 __all__ = ["CHAPTERS", "CHAPTER_BY_NAME", "Chapter", "Page", "RunsFailed", "budget_summary", "budget_table",
-           "cut_table", "figures_dir", "grid_table", "provenance_lines", "resolve", "root", "setup", "steps_table"]
+           "campaign_table", "cut_table", "figures_dir", "grid_table", "provenance_lines", "resolve", "root", "setup", "steps_table"]

@@ -184,7 +184,7 @@ KERNEL_STOP_GRACE_S = 10.0
 @contextlib.contextmanager
 def _interrupts_stop(kernels: list) -> Iterator[None]:
     """Within: SIGINT and SIGTERM stop the ``kernels`` (``psutil.Process``) and everything they
-    started, then raise :class:`~dimreturn.sweep.Interrupted`, which leaves only once all of it
+    started, then raise :class:`~dimreturn.processes.Interrupted`, which leaves only once all of it
     has exited: no sweep worker outlives the build to store a record nobody waits for.
 
     jupyter_client starts each kernel in a session of its own, so a kernel's process group holds
@@ -194,7 +194,7 @@ def _interrupts_stop(kernels: list) -> Iterator[None]:
     :data:`KERNEL_STOP_GRACE_S` gets SIGKILL, as do descendants that left the group."""
     import psutil
 
-    from dimreturn.sweep import signals_raise
+    from dimreturn.processes import signals_raise
 
     stopping: list[psutil.Process] = []
 
@@ -367,7 +367,7 @@ def make_book(budget: str, results: Path, chapters: Sequence[Chapter] = CHAPTERS
     interrupted by SIGINT (Ctrl-C), 143 by SIGTERM -- each after stopping the kernel and the
     runs it had started (:func:`_interrupts_stop`), with one line on stderr. ``preamble``: lines
     printed below the header (the device and the cost, :func:`dimreturn.cli.device_and_cost`)."""
-    from dimreturn.sweep import signals_raise
+    from dimreturn.processes import signals_raise
 
     if mode not in MODES:
         raise ValueError(f"mode {mode!r} is not allowed; allowed: {', '.join(MODES)}")

@@ -119,7 +119,11 @@ def cut_table(budget: str):
     from dimreturn.grids import cut_cells
     from dimreturn.config import describe
 
-    cut, rows = cut_cells(budget), []
+    from dimreturn.grids import campaign_configs
+
+    pending = {c.key for c in campaign_configs(budget)}  # listed apart: campaign_table
+    cut = {name: [c for c in configs if c.key not in pending] for name, configs in cut_cells(budget).items()}
+    rows = []
     for name, configs in cut.items():
         if not configs:
             continue
@@ -134,3 +138,26 @@ def cut_table(budget: str):
         rows.append({"grid": "all", "runs left out": f"{len(every)} runs",
                      "estimated job-hours": round(sum(e.total_s for e in ests if e) / 3600, 1)})
     return pd.DataFrame(rows, columns=["grid", "runs left out", "estimated job-hours"]).set_index("grid")
+
+
+def campaign_table(budget: str, results):
+    """The campaign's runs (:func:`dimreturn.grids.campaign_configs`: the cells the quick grids take
+    in once their records are committed), in its order of priority: each with its estimated
+    job-hours on the machine of the cost table and whether ``results`` holds it, and the running
+    total. Empty at budgets without a campaign."""
+    import pandas as pd
+
+    from dimreturn import costs
+    from dimreturn.config import describe
+    from dimreturn.grids import campaign_configs
+    from dimreturn.store import Store
+
+    store, rows, total = Store(results, read_only=True), [], 0.0
+    for c in campaign_configs(budget):
+        est = costs.estimate(c)
+        total += est.total_s / 3600 if est else 0.0
+        rows.append({"run": describe(c).rsplit(" [", 1)[0],
+                     "transitions": f"{c.total_steps:,}",
+                     "estimated job-hours": round(est.total_s / 3600, 2) if est else "no estimate",
+                     "total": round(total, 1), "stored": "yes" if store.has(c) else "no"})
+    return pd.DataFrame(rows, columns=["run", "transitions", "estimated job-hours", "total", "stored"])
