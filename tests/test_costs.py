@@ -161,3 +161,24 @@ def test_a_probe_whose_process_dies_is_reported_and_the_others_are_stored(tmp_pa
     assert any(c.horizon == 0 for c in todo) and any(c.horizon > 0 for c in todo)
     assert {p.key for p in table.probes.values()} == {c.key for c in todo if c.horizon > 0}
     assert "its process ended without an answer" in capsys.readouterr().out
+
+
+def test_the_measured_tables_are_package_data_found_without_a_checkout(monkeypatch):
+    """The cost and FLOP tables live inside the package (declared package data), so an installed
+    wheel finds them where a checkout does; the environment variables still override them."""
+    import tomllib
+    from pathlib import Path
+
+    import dimreturn
+    from dimreturn import flops
+
+    monkeypatch.delenv("DIMRETURN_COSTS", raising=False)
+    monkeypatch.delenv("DIMRETURN_FLOPS", raising=False)
+    package = Path(dimreturn.__file__).resolve().parent
+    assert costs.default_table_path() == package / "measured" / "costs.json"
+    assert flops.default_table_path() == package / "measured" / "flops.json"
+    assert costs.default_table_path().is_file() and flops.default_table_path().is_file()
+    declared = tomllib.loads((package.parents[1] / "pyproject.toml").read_text())
+    assert "measured/*.json" in declared["tool"]["setuptools"]["package-data"]["dimreturn"]
+    monkeypatch.setenv("DIMRETURN_COSTS", "/elsewhere/costs.json")
+    assert costs.default_table_path() == Path("/elsewhere/costs.json")

@@ -96,7 +96,7 @@ def test_the_table_is_the_papers_own_rows():
 
 
 def test_paper_estimates_against_a_hand_computation_from_the_papers_table():
-    flops = {c["key"]: c["flops"] for c in json.loads((ROOT / "book/measured/flops.json").read_text())["counts"]}
+    flops = {c["key"]: c["flops"] for c in json.loads((ROOT / "src/dimreturn/measured/flops.json").read_text())["counts"]}
     ce5 = Config("hopper", agent="sac", expansion="critic", model="oracle", horizon=5, budget="paper")
     e = dev.paper_estimate(ce5)
     assert (e.source, e.total_s) == ("paper", 5.5 * 3600)  # 5h30m

@@ -183,7 +183,7 @@ def test_dqn_update_flops():
 def test_the_committed_table_is_what_a_trace_gives_now():
     table = flops.FlopTable.load()
     if not table.current:
-        pytest.skip("book/measured/flops.json was traced with other package versions (it is not read)")
+        pytest.skip("the package's measured/flops.json was traced with other package versions (it is not read)")
     for grid, method in (("sac_main", "sac-ce-oracle"), ("dqn_main", "dqn")):
         config = next(c for c in GRIDS[grid].configs("smoke") if c.method == method)
         assert config.key in table.counts, "regenerate it: python -m dimreturn.flops --write"

@@ -26,6 +26,7 @@ EXPECTED = {
     ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 1),
     ("discount", "smoke"): 1 + 2 * 1,
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
+    ("probes", "paper"): 5, ("probes", "quick"): 0, ("probes", "smoke"): 1,
     ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 19 + 5, ("gradients", "smoke"): 2 * 6,
 }
 

@@ -11,7 +11,7 @@ its updates (``step``), of one evaluation (``eval``) and of the start. Estimates
 seconds, i.e. job-seconds: what a run costs a job of a sweep, one process per core, whatever else
 shared the machine while it was probed.
 
-:class:`CostTable` keeps the probes of a machine (committed as ``book/measured/costs.json``) and
+:class:`CostTable` keeps the probes of a machine (committed as ``src/dimreturn/measured/costs.json``) and
 estimates any config from them:
 
 * a config whose kind (env, agent, method, particles, target analysis, horizon) was probed: its
@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 from dimreturn.config import BUDGET_NAMES, Config, describe
-from dimreturn.files import write_atomic
+from dimreturn.files import measured_table, write_atomic
 
 #: Env steps of a timed segment at most (an InvertedPendulum quick interval is ~190 steps, a
 #: MinAtar one ~10,000 frames).
@@ -58,10 +58,8 @@ SEGMENTS = 3
 
 
 def default_table_path() -> Path:
-    """``$DIMRETURN_COSTS`` or ``book/measured/costs.json`` of the repository holding this package."""
-    if os.environ.get("DIMRETURN_COSTS"):
-        return Path(os.environ["DIMRETURN_COSTS"])
-    return Path(__file__).resolve().parents[2] / "book" / "measured" / "costs.json"
+    """``$DIMRETURN_COSTS`` or the package's ``measured/costs.json`` (:func:`dimreturn.files.measured_table`)."""
+    return measured_table("costs.json", "DIMRETURN_COSTS")
 
 
 @dataclass(frozen=True)
@@ -526,7 +524,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dimreturn.costs", description=__doc__.splitlines()[0])
     parser.add_argument("mode", choices=("measure", "report"))
     parser.add_argument("--budget", choices=BUDGET_NAMES, default="quick")
-    parser.add_argument("--table", default=None, help="cost table (default: book/measured/costs.json)")
+    parser.add_argument("--table", default=None, help="cost table (default: the package's measured/costs.json)")
+    parser.add_argument("--out", default="book/measured/costs.md", help="report: the page written (default: "
+                        "book/measured/costs.md)")
     parser.add_argument("--jobs", type=int, default=1, help="probes at a time (measure)")
     parser.add_argument("--limit", type=int, default=None, help="at most this many probes (measure)")
     parser.add_argument("--steps", type=int, default=None,
@@ -547,7 +547,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return getattr(interrupt, "status", 130)
         return 0
     text = report(args.budget, CostTable.load(path), args.results)
-    out = path.with_suffix(".md")
+    out = Path(args.out)
     out.write_text(text)
     print(text)
     print(f"written: {out}")

@@ -7,7 +7,7 @@ holds most of its memory (JAX preallocates), which the sweep's worker processes 
 :func:`estimator` estimates a config's device-seconds on a device: from the cost probes made on
 that device (:meth:`dimreturn.costs.CostTable.for_device`), and on an accelerator without such a probe from the paper's own A100 timings,
 ``tab:computation_times`` (:data:`PAPER_TABLE`, the table's LaTeX rows as the paper has them),
-scaled by the work of the run: FLOPs of one update (``book/measured/flops.json``,
+scaled by the work of the run: FLOPs of one update (the package's ``measured/flops.json``,
 :mod:`dimreturn.flops`) x updates x seeds, over the same for the table's cell
 (:func:`paper_estimate`). :func:`cost_line` sums the missing runs of a budget in words, each
 estimate labelled by its source; :func:`refusal` is the one line with which the book and the

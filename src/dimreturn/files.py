@@ -1,5 +1,6 @@
 """Writing files so that a reader never sees half of one, and a crash loses at most the file
-being written: the one way records, checkpoints and the measured tables reach the disk."""
+being written: the one way records, checkpoints and the measured tables reach the disk; and
+where the measured tables live."""
 
 from __future__ import annotations
 
@@ -37,3 +38,13 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
         tmp.unlink(missing_ok=True)
     fsync_dir(path.parent)
     return path
+
+
+def measured_table(name: str, variable: str) -> Path:
+    """``$variable`` if set, else the measured table ``name`` shipped inside the package
+    (``dimreturn/measured/``, declared package data: the same path in a checkout, an editable
+    install and an installed wheel). ``python -m dimreturn.costs measure`` and
+    ``python -m dimreturn.flops --write`` write there, so a checkout commits what they measured."""
+    if os.environ.get(variable):
+        return Path(os.environ[variable])
+    return Path(__file__).resolve().parent / "measured" / name

@@ -49,7 +49,7 @@ simulator for the oracle, the ensemble for the learned model) are counted apart 
 
 Tracing one config's update takes one to ten seconds (the simulator's step is traced anew for
 every config), so the counts of the figures' grids at every budget are committed in
-``book/measured/flops.json`` (:class:`FlopTable`), made by ``python -m dimreturn.flops --write``;
+``src/dimreturn/measured/flops.json`` (:class:`FlopTable`), made by ``python -m dimreturn.flops --write``;
 :func:`update_count` reads a count there when the table was made with the packages installed
 now, and traces the config otherwise. ``tests/test_flops.py`` compares two of its smoke entries
 (SAC-CE-oracle, DQN) with a fresh trace, which a change of the networks, the targets or the
@@ -483,10 +483,10 @@ TABLE_GRIDS = ("sac_main", "dqn_main")
 
 
 def default_table_path() -> Path:
-    """``$DIMRETURN_FLOPS`` or ``book/measured/flops.json`` of the repository holding this package."""
-    if os.environ.get("DIMRETURN_FLOPS"):
-        return Path(os.environ["DIMRETURN_FLOPS"])
-    return Path(__file__).resolve().parents[2] / "book" / "measured" / "flops.json"
+    """``$DIMRETURN_FLOPS`` or the package's ``measured/flops.json`` (:func:`dimreturn.files.measured_table`)."""
+    from dimreturn.files import measured_table
+
+    return measured_table("flops.json", "DIMRETURN_FLOPS")
 
 
 def package_versions() -> dict[str, str | None]:
@@ -627,7 +627,7 @@ def write_table(budgets: Sequence[str], grids: Sequence[str] = TABLE_GRIDS,
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m dimreturn.flops --budget smoke [--grid sac_main]``: the table of
     :func:`flops_table` for a budget's configs, traced now, printed as Markdown; ``--write``:
-    the configs of :data:`TABLE_GRIDS` at every budget traced into ``book/measured/flops.json``."""
+    the configs of :data:`TABLE_GRIDS` at every budget traced into the package's ``measured/flops.json``."""
     from dimreturn.config import BUDGET_NAMES
     from dimreturn.grids import GRIDS
 
@@ -637,7 +637,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--grid", action="append", choices=sorted(GRIDS), help="grids (default: all; with "
                         f"--write, {', '.join(TABLE_GRIDS)})")
     parser.add_argument("--write", action="store_true", help="trace into the committed table")
-    parser.add_argument("--table", default=None, help="the table's path (default: book/measured/flops.json)")
+    parser.add_argument("--table", default=None, help="the table's path (default: the package's measured/flops.json)")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     if args.write:

@@ -303,6 +303,8 @@ _QUICK = {
     # cheapest that has a one-particle counterpart in sac_main, tests Q3's "same returns".
     "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 1)}}, particles=QUICK_PARTICLES),
     "target_analysis": Scope(envs=("inverted_pendulum",)),
+    # The probed plain runs are the campaign's: none of its records is committed yet.
+    "probes": Scope(envs=(), probes=QUICK_PROBED),
 }
 
 
@@ -349,11 +351,18 @@ def _grids() -> dict[str, Grid]:
     targets = Grid("target_analysis", "fig:sac_h_target_wasserstein", ("sac",), CONTINUOUS_ENVS,
                    ("ce-oracle",), (0,), scopes={"smoke": _smoke_scope(), "quick": _QUICK["target_analysis"]},
                    target_analysis=True)
+    # Q4 and Q5 at the checkpoints of plain SAC runs (dimreturn.probes): the actor-expansion gradient
+    # and the CE target's variance and bias for every H, through the oracle and a learned ensemble.
+    # At quick they are sac_main's baselines of the probed envs (the same records); at paper, runs
+    # of their own, as the Q3 runs are.
+    probes = Grid("probes", "fig:expansion_selected_grads, fig:actor_grads_all (probes)", ("sac",), CONTINUOUS_ENVS,
+                  ("ce-oracle",), (0,), scopes={"smoke": _smoke_scope(probes=("inverted_pendulum",)),
+                                                "quick": _QUICK["probes"], "paper": Scope(probes=CONTINUOUS_ENVS)})
     # Gradient statistics are logged by every SAC and DDPG run: the union of both main grids.
     gradients = Grid("gradients", "fig:expansion_selected_grads, fig:critic_grads_all, "
                      "fig:actor_grads_all, fig:*_grads_all_ddpg", ("sac", "ddpg"), CONTINUOUS_ENVS,
                      CONTINUOUS_METHODS, PAPER_HORIZONS, union=(sac, ddpg))
-    return {g.name: g for g in (sac, dqn, ddpg, particles, discount, targets, gradients)}
+    return {g.name: g for g in (sac, dqn, ddpg, particles, discount, targets, probes, gradients)}
 
 
 #: Every named grid, by name.

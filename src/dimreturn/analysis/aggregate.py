@@ -222,11 +222,14 @@ def baseline_rows(table: pd.DataFrame, agent: str = "sac", baseline: Selector = 
     return table[_mask(table, baseline if baseline is not None else default_baseline(agent))]
 
 
-def present_methods(table: pd.DataFrame, agent: str | None = None) -> list[str]:
-    """Expansion methods (H > 0) present in ``table``, in the paper's row order."""
+def present_methods(table: pd.DataFrame, agent: str | None = None, expansion: str | None = None) -> list[str]:
+    """Expansion methods (H > 0) present in ``table``, in the paper's row order; ``agent`` and
+    ``expansion`` ('critic', 'actor', 'retrace') keep only theirs."""
     found = table.loc[table["horizon"] > 0, "method"].dropna().unique().tolist()
     if agent is not None:
         found = [m for m in found if method_agent(m) == agent]
+    if expansion is not None:
+        found = [m for m in found if parse_method(m)[1] == expansion]
     rank = {f"{method_agent(m)}-{s}": i for m in found for i, s in enumerate(CONTINUOUS_METHODS)}
     return sorted(found, key=lambda m: (method_agent(m), rank.get(m, len(CONTINUOUS_METHODS)), m))
 

@@ -547,6 +547,59 @@ def target_distribution(targets: pd.DataFrame, *, horizons: Sequence[int] | None
     return _finish(fig, title)
 
 
+_MODEL_STYLE = {"oracle": (OKABE_ITO[0], "o", "oracle"), "ensemble": (OKABE_ITO[1], "s", "learned model (NN)")}
+
+
+def probe_targets(variance: pd.DataFrame, bias: pd.DataFrame, *, envs: Sequence[str] | None = None,
+                  title: str | None = None) -> matplotlib.figure.Figure:
+    """The Q4 probes (:func:`dimreturn.analysis.tidy.probe_runs` of ``target_var`` and
+    ``target_bias``): against H, (1) the variance over particles of the CE target of ``Q(s, a)``
+    and (2) its bias against Monte Carlo returns, one column per env, one line per model (the
+    oracle; the ensemble fitted at the checkpoint). Each point: per seed, the mean over the
+    probed checkpoints and the replayed pairs; the line the mean over seeds, the band their
+    range. H = 0 (the one-step target, no model) is shared by both lines."""
+    t = variance.merge(bias[["key", "seed", "step", "horizon", "method", "target_bias"]],
+                       on=["key", "seed", "step", "horizon", "method"], how="outer") if len(variance) else variance
+    title = title if title is not None else "CE targets at the checkpoints of plain SAC runs (probes)"
+    if t.empty:
+        return unavailable("no run of this build measured the probes (dimreturn.probes)", title)
+    t = t.assign(model=t["model"].where(t["horizon"] > 0, None))
+    env_list = _order_envs(t["env"].unique() if envs is None else [e for e in envs if e in set(t["env"])])
+    rows = [("target_var", "target variance\n(over particles)", True), ("target_bias", "target bias\n(target − MC)", False)]
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(2, len(env_list), squeeze=False, sharex=True,
+                                 figsize=(max(3.0, 2.6 * len(env_list)) + 0.6, 4.4), layout="constrained")
+        for c, env in enumerate(env_list):
+            d = t[t["env"] == env]
+            axes[0, c].set_title(env_label(env))
+            for r, (col, label, log) in enumerate(rows):
+                ax = axes[r, c]
+                zero = d[d["horizon"] == 0].groupby("seed")[col].mean()  # [seed]
+                for model, (colour, marker, name) in _MODEL_STYLE.items():
+                    dm = d[d["model"] == model]
+                    if dm.empty:
+                        continue
+                    line = dm.groupby(["horizon", "seed"])[col].mean().unstack("seed")  # [H, seed]
+                    if len(zero):
+                        line = pd.concat([zero.to_frame(0).T, line])
+                    hs = line.index.to_numpy(int)
+                    ax.plot(hs, line.mean(axis=1), color=colour, marker=marker, ms=3, label=name)
+                    ax.fill_between(hs, line.min(axis=1), line.max(axis=1), color=colour, alpha=0.18, lw=0)
+                if log:
+                    ax.set_yscale("log")
+                else:
+                    ax.axhline(0.0, color="#777777", lw=0.8, ls=":")
+                ax.set_xscale("symlog", linthresh=1.0)
+                ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda x, _p: f"{x:g}"))
+            axes[-1, c].set_xlabel("rollout horizon H")
+        for r, (_, label, _) in enumerate(rows):
+            axes[r, 0].set_ylabel(label)
+        handles = [Line2D([], [], color=cl, marker=mk, ms=3, label=nm) for cl, mk, nm in _MODEL_STYLE.values()]
+        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), title="model of the expansion",
+                   title_fontsize=8)
+    return _finish(fig, title)
+
+
 # ----- Q6: discount factor ----------------------------------------------------------------------
 def discount_ablation(table: pd.DataFrame, method: str = "sac-ce-oracle", env: str = "inverted_pendulum", *,
                       gammas: Sequence[float] | None = None, horizons: Sequence[int] | None = None,

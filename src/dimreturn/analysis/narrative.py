@@ -208,6 +208,19 @@ def gradients(curves: pd.DataFrame, kind: str, methods: Sequence[str]) -> str:
     return _bullets(lines) if lines else f"No {kind}-gradient statistics in these runs."
 
 
+def gradient_summary(sac: pd.DataFrame, ddpg: pd.DataFrame) -> str:
+    """:func:`gradients` of the critic under critic expansion and of the actor under actor
+    expansion, for SAC and for DDPG: the gradients page's summary."""
+    from dimreturn.analysis import aggregate as ag
+
+    parts = []
+    for name, table, agent in (("SAC", sac, "sac"), ("DDPG", ddpg, "ddpg")):
+        for kind, expansion, short in (("critic", "critic", "CE"), ("actor", "actor", "AE")):
+            methods = ag.present_methods(table, agent, expansion) if len(table) else []
+            parts.append(f"**{name} {kind} ({short}).**\n\n" + gradients(table, kind, methods))
+    return "\n\n".join(parts)
+
+
 def discount(curves: pd.DataFrame, method: str, env: str = "inverted_pendulum") -> str:
     """Per discount factor: the final performance (normalized by that gamma's own H = 0 run) per
     H of ``method`` and the best H."""

@@ -6,6 +6,10 @@
 - :func:`timing_records`: one row per stored run with its measured compile and run time and the
   device it ran on, the input of :func:`dimreturn.analysis.tables.computation_time_table`, and
   optionally the FLOPs of one update counted from its config (:mod:`dimreturn.flops`).
+- :func:`probe_runs`: the Q4/Q5 probe columns of the runs that measured them
+  (``probe_actor_grad_std_{model}_h{H}``, ``probe_target_var_...``, ``probe_target_bias_...``)
+  in the form of the runs' own table, one pseudo-run per (model, H), so that the figures and
+  narratives of the in-training measures read them as they are.
 - :func:`device_label`: a record's machine in a few words.
 """
 
@@ -19,6 +23,47 @@ import pandas as pd
 from dimreturn.config import Config
 
 _TARGET_COLUMN = re.compile(r"^(wasserstein|target_mean|target_var)_h(\d+)$")
+_PROBE_COLUMN = re.compile(r"^probe_(actor_grad_std|target_var|target_bias)_(\w+?)_h(\d+)$")
+#: What each probe stands for: (the column it fills in the pseudo-run, the expansion it probes).
+PROBES = {"actor_grad_std": ("actor_grad_std", "ae"), "target_var": ("target_var", "ce"),
+          "target_bias": ("target_bias", "ce")}
+
+
+def probe_runs(curves: pd.DataFrame, probe: str = "actor_grad_std") -> pd.DataFrame:
+    """The ``probe`` columns of the runs in ``curves`` that measured them (:mod:`dimreturn.probes`),
+    as a runs table of pseudo-runs: for each (model, H > 0) of the probes, the rows of the probed
+    run at its probed checkpoints with ``method`` the expansion agent the probe reproduces
+    (``sac-ae-oracle`` for the actor gradient through the oracle, ``sac-ce-ensemble`` for the
+    CE target through the learned model), ``horizon`` H and the probe's value in the column the
+    agent's own runs log (``actor_grad_std``; ``target_var``, ``target_bias``); H = 0 is the plain
+    agent's row (``method`` the agent). ``source`` is ``"probe"`` on every row, to tell them from
+    the measures the expansion runs log while they train. Empty (with the table's columns) when
+    no run has the probe.
+
+    ``probe``: ``actor_grad_std`` (Q5), ``target_var`` or ``target_bias`` (Q4).
+    """
+    if probe not in PROBES:
+        raise ValueError(f"probe = {probe!r} is not allowed; allowed: {', '.join(PROBES)}")
+    column, short = PROBES[probe]
+    found = [(m.group(2), int(m.group(3)), c) for c in curves.columns
+             if (m := _PROBE_COLUMN.match(c)) and m.group(1) == probe]
+    keep = [c for c in curves.columns if not c.startswith("probe_") and c not in ("actor_grad_std", "target_var",
+                                                                              "target_bias")]
+    frames = []
+    if found:
+        probed = curves[curves[[c for *_, c in found]].notna().any(axis=1)]
+        for model, h, c in found:
+            if h == 0 and model != found[0][0]:
+                continue  # H = 0 uses no model: one pseudo-run, whichever model's column
+            rows = probed[keep].copy()
+            rows["horizon"] = h
+            rows["method"] = rows["agent"] if h == 0 else rows["agent"] + f"-{short}-{model}"
+            rows["expansion"] = "none" if h == 0 else {"ae": "actor", "ce": "critic"}[short]
+            rows["model"] = None if h == 0 else model
+            rows[column] = probed[c].to_numpy()
+            frames.append(rows)
+    out = pd.concat(frames, ignore_index=True) if frames else curves[keep].iloc[:0].assign(**{column: []})
+    return out.assign(source="probe")
 
 
 def target_horizons(curves: pd.DataFrame) -> list[int]:
