@@ -21,9 +21,9 @@ from toy import LinearEnv
 HIDDEN = (8,)  # small networks: the finite differences perturb every policy parameter
 
 
-def _probed_run(env, horizons, models=("oracle",), samples=4, particles=2, mc_horizon=8):
+def _probed_run(env, horizons, models=("oracle",), samples=4, particles=2, mc_horizon=8, micro_batch=None):
     spec = Probes(samples=samples, particles=particles, mc_horizon=mc_horizon, horizons=horizons, models=models,
-                  gradient_batches=1, fit_steps=4, chunk=samples)
+                  gradient_batches=1, fit_steps=4, chunk=samples, micro_batch=micro_batch)
     cfg = Config("inverted_pendulum", agent="ddpg", budget="smoke", continuous=ContinuousHyper(hidden=HIDDEN),
                  probes=spec)
     tr = Train(cfg, env=env)
@@ -63,13 +63,15 @@ def _actor_loss_by_hand(policy, critic, env, mean, std, obs0, horizon, gamma):
     return -total / len(obs0) / (horizon + 1)
 
 
-def test_actor_gradient_std_matches_finite_differences():
+@pytest.mark.parametrize("micro_batch", [None, 2])
+def test_actor_gradient_std_matches_finite_differences(micro_batch):
     """DDPG on the deterministic linear system: the probe's std over all policy parameters of
     the gradient of actor expansion's objective, at H = 0, 1 and 3, against the std of a central
-    finite-difference gradient of that objective computed by hand in float64."""
+    finite-difference gradient of that objective computed by hand in float64; the same whether
+    the minibatch of 6 is differentiated at once or in chunks of 2 (``micro_batch``)."""
     env = LinearEnv(limit=float("inf"))
     horizons = (0, 1, 3)
-    tr, rs = _probed_run(env, horizons)
+    tr, rs = _probed_run(env, horizons, micro_batch=micro_batch)
     batch = CheckpointProbes.sample(rs.probe, rs.replay, jax.random.PRNGKey(2), 6)
     got = tr.probes.actor_gradient_std(tr.agent, rs.agent, {"oracle": None}, rs.norm, batch, jax.random.PRNGKey(3))
 
@@ -180,6 +182,9 @@ SMOKE = Probes.for_budget("smoke")
     (dict(samples=0), "probes.samples"),
     (dict(gradient_batches=1.5), "probes.gradient_batches"),
     (dict(fit_steps=0), "probes.fit_steps"),
+    (dict(micro_batch=3), "probes.micro_batch"),  # does not divide the smoke batch of 16
+    (dict(micro_batch=0), "probes.micro_batch"),
+    (dict(every=0), "probes.every"),
 ])
 def test_bad_probe_settings_name_the_field_the_value_and_what_is_allowed(change, field):
     bad = dataclasses.replace(SMOKE, **change)

@@ -240,7 +240,10 @@ class Probes:
     every probed checkpoint for ``fit_steps`` gradient steps, from where it stood at the previous
     one. ``every``: the probes measure at every ``every``-th checkpoint and at the last (their
     columns are NaN at the others): on the slow simulators they cost more than the training
-    between two checkpoints.
+    between two checkpoints. ``micro_batch``: the gradient probe differentiates its minibatch in
+    chunks of this many states, one after the other (the gradient of a batch mean is the mean of
+    its equal chunks' gradients), which bounds the memory of back-propagating through long
+    rollouts of the simulator; None: the whole minibatch at once.
     """
 
     samples: int = 10_000
@@ -252,15 +255,18 @@ class Probes:
     fit_steps: int = 2_000
     chunk: int = 1_000  # samples of the target probe rolled out at once (memory bound)
     every: int = optional(1)
+    micro_batch: int | None = optional(None)
 
     @classmethod
     def for_budget(cls, budget: str) -> "Probes":
         if budget == "smoke":  # every = 2: the first of its two checkpoints skips the probes, the last has them
             return cls(samples=4, particles=4, mc_horizon=8, horizons=(0, 1, 3), gradient_batches=1, fit_steps=4,
-                       chunk=4, every=2)
+                       chunk=4, every=2, micro_batch=8)
         if budget == "quick":  # 10 of the 50 checkpoints (book/measured/costs.md: the probes' cost)
+            # micro_batch: back-propagating 256 Hopper states through 30 positional steps at once
+            # took more than the machine's 23 GB
             return cls(samples=64, particles=16, mc_horizon=100, horizons=PAPER_HORIZONS, gradient_batches=4,
-                       fit_steps=500, chunk=64, every=5)
+                       fit_steps=500, chunk=64, every=5, micro_batch=32)
         return cls()
 
 
@@ -484,11 +490,17 @@ class Config:
         m = pr.models
         if not isinstance(m, tuple) or not m or len(set(m)) != len(m) or any(x not in MODELS for x in m):
             _fail("probes.models", m, f"a non-empty tuple of distinct models among {', '.join(MODELS)}")
+        mb = pr.micro_batch
+        if mb is not None and (not isinstance(mb, int) or isinstance(mb, bool) or mb < 1):
+            _fail("probes.micro_batch", mb, "None or an integer >= 1 dividing batch_size")
         if "ensemble" in m and (not isinstance(pr.fit_steps, int) or isinstance(pr.fit_steps, bool)
                                 or pr.fit_steps < 1):
             _fail("probes.fit_steps", pr.fit_steps, "an integer >= 1 (the ensemble's gradient steps per checkpoint)")
 
     def _check_schedule(self) -> None:
+        mb = None if self.probes is None else self.probes.micro_batch
+        if mb is not None and self.batch_size % mb:  # once batch_size is resolved
+            _fail("probes.micro_batch", mb, f"None or an integer >= 1 dividing batch_size = {self.batch_size}")
         for name in ("total_steps", "num_envs", "action_repeat", "episode_length", "min_replay",
                      "max_replay", "batch_size", "num_evals", "eval_envs"):
             v = getattr(self, name)

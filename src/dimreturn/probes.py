@@ -175,10 +175,26 @@ class CheckpointProbes:
         """Actor expansion's gradient std (``grad_stats``, as the agents log it) on one minibatch
         ``batch`` of replayed states, per column ``probe_actor_grad_std_{model}_h{H}``."""
         p = agent_state.params
+        size = batch["obs"].shape[0]
+        chunk = self.spec.micro_batch or size
+        if size % chunk:
+            raise ValueError(f"probes.micro_batch = {chunk} does not divide the minibatch of {size}")
+        # The gradient of the batch-mean loss is the mean of the gradients of its equal chunks'
+        # means: chunks one after the other bound the memory of the backward pass.
+        chunks = jax.tree_util.tree_map(lambda x: x.reshape((size // chunk, chunk) + x.shape[1:]), batch)
 
         def std(loss_of, model_params):
-            g, _ = jax.grad(loss_of, has_aux=True)(p.policy, p, model_params, norm, batch, key)
-            return grad_stats(g)["std"]
+            if size == chunk:
+                g, _ = jax.grad(loss_of, has_aux=True)(p.policy, p, model_params, norm, batch, key)
+                return grad_stats(g)["std"]
+
+            def one(i_part):
+                i, part = i_part
+                return jax.grad(loss_of, has_aux=True)(p.policy, p, model_params, norm, part,
+                                                       jax.random.fold_in(key, i))[0]
+
+            g = jax.lax.map(one, (jnp.arange(size // chunk), chunks))
+            return grad_stats(jax.tree_util.tree_map(lambda x: x.mean(0), g))["std"]
 
         plain = std(agent.actor_loss, None) if 0 in self.spec.horizons else None
         out = {}

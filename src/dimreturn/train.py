@@ -340,14 +340,16 @@ class Train:
         return rs, metrics
 
     def _checkpoint_probes(self, rs: RunnerState) -> tuple[RunnerState, dict]:
-        """Q4 and Q5: the expansion's targets and gradients at this checkpoint, of all seeds. The
-        seeds step in lockstep, so the interval just ended is seed 0's; the test is outside the
-        seeds' ``vmap``, so ``lax.cond`` skips the probes' computation where they are not due."""
+        """Q4 and Q5: the expansion's targets and gradients at this checkpoint, of all seeds, one
+        seed after the other (``lax.map``: the probes' rollouts of every H through the simulator
+        would hold every seed's memory at once under ``vmap``). The seeds step in lockstep, so
+        the interval just ended is seed 0's; the test is outside the seeds' loop, so ``lax.cond``
+        skips the probes' computation where they are not due."""
         from dimreturn.probes import probed
 
         def measure(rs):
-            probe, found = self.over_seeds(
-                lambda s: self.probes.measure(self.agent, s.probe, s.agent, s.norm, s.replay))(rs)
+            probe, found = jax.lax.map(
+                lambda s: self.probes.measure(self.agent, s.probe, s.agent, s.norm, s.replay), rs)
             return rs.replace(probe=probe), found
 
         def skip(rs):
