@@ -6,7 +6,7 @@
 Each measurement runs in a new process against one fresh cache directory: the first process
 compiles and writes the cache (cold), the second reads it (warm). A third process with the
 cache off is the reference. With ``--train`` the program is a real training run
-(``dimreturn.train.run``) and the time is its own ``compile_s``; without it, a stand-in with
+(``dimreturn.rl.train.run``) and the time is its own ``compile_s``; without it, a stand-in with
 the shape of a training program (MLP updates inside ``lax.scan``, seeds ``vmap``ped), timed
 from ``lower`` to ``compile``.
 """
@@ -53,8 +53,8 @@ def stand_in_compile_s(width: int, steps: int) -> float:
 
 
 def train_compile_s(grid: str, budget: str, index: int) -> float:
-    from dimreturn.grids import get_grid
-    from dimreturn.train import run
+    from dimreturn.campaign.grids import get_grid
+    from dimreturn.rl.train import run
 
     # No checkpoint: a second process would resume the first one's run and report its compile_s.
     return float(run(get_grid(grid).configs(budget)[index], progress=False, checkpoints=False).compile_s)
@@ -101,7 +101,7 @@ def main() -> None:
     for _ in range(args.repeats):
         with tempfile.TemporaryDirectory(prefix="jax-cache-") as cache:
             rows.append((measure(args, None), measure(args, cache), measure(args, cache)))
-    what = f"dimreturn.train.run({args.train} @ {args.budget} #{args.index})" if args.train else \
+    what = f"dimreturn.rl.train.run({args.train} @ {args.budget} #{args.index})" if args.train else \
         f"stand-in: vmap(2) x scan({args.steps}) of a 8-{args.width}-{args.width}-1 MLP update"
     print(f"compile_s, each in a fresh process ({what}):")
     print(f"{'no cache':>10} {'cold':>10} {'warm':>10} {'warm/cold':>10}")

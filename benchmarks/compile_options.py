@@ -34,8 +34,8 @@ def child(grid: str, budget: str, index: int, which: str) -> dict:
     import jax
 
     from dimreturn.compile_cache import WITHOUT_FUSION_EMITTERS
-    from dimreturn.grids import get_grid
-    from dimreturn.train import Train
+    from dimreturn.campaign.grids import get_grid
+    from dimreturn.rl.train import Train
 
     config = get_grid(grid).configs(budget)[index]
     options = dict(config.compiler_options)
@@ -75,7 +75,7 @@ def main() -> None:
     if args.child:
         print(json.dumps(child(args.grid, args.budget, args.index[0], args.child)))
         return
-    from dimreturn.grids import get_grid
+    from dimreturn.campaign.grids import get_grid
 
     indices = args.index if args.index else range(len(get_grid(args.grid).configs(args.budget)))
     print(f"{args.grid} at {args.budget}: compile (wall s, CPU s) and run (s), medians of {args.repeats} "

@@ -2,12 +2,12 @@
 
     python benchmarks/device_check.py plan   --out OUT --seconds S   # the dry run: what would run, and its estimate
     python benchmarks/device_check.py device --out OUT               # the device JAX uses; exit 3 if not a GPU
-    python benchmarks/device_check.py probes --out OUT               # cost probes (dimreturn.costs.measure)
+    python benchmarks/device_check.py probes --out OUT               # cost probes (dimreturn.campaign.costs.measure)
     python benchmarks/device_check.py ratios --out OUT               # their per-step ratios against the paper's
 
 The probes are those of :data:`PROBES`, paper budget, in that order (the paper's headline ratios
 first: Hopper, CE-oracle H=5 about 16.5x H=0, Retrace H=5 about 1.15x), each in its own process
-(:func:`dimreturn.costs.measure_missing`), into ``OUT/costs.json``: a cost table of this GPU, which
+(:func:`dimreturn.campaign.costs.measure_missing`), into ``OUT/costs.json``: a cost table of this GPU, which
 the sweep that follows plans with (``DIMRETURN_COSTS``). Killed (the script's time limit), what
 was probed is kept.
 """
@@ -45,8 +45,8 @@ def probes() -> list[Config]:
 
 def plan(out: Path, seconds: float, install_s: float = 120.0, probes_s: float = 300.0) -> int:
     """The dry run: nothing installed, no device opened, nothing written."""
-    from dimreturn import device as dev
-    from dimreturn.sweep import dry_run
+    from dimreturn.campaign import device as dev
+    from dimreturn.campaign.sweep import dry_run
 
     print(f"device check into {out}, {seconds:.0f} s in all")
     print(f"1. install: make venv DEVICE=cuda  (.venv-cuda from environment-cuda.lock; about {install_s:.0f} s)")
@@ -67,7 +67,7 @@ def plan(out: Path, seconds: float, install_s: float = 120.0, probes_s: float = 
 
 
 def device(out: Path) -> int:
-    from dimreturn.device import local_device
+    from dimreturn.campaign.device import local_device
 
     found = local_device()
     print(f"device: {found}")
@@ -81,7 +81,7 @@ def device(out: Path) -> int:
 
 
 def run_probes(out: Path) -> int:
-    from dimreturn import costs
+    from dimreturn.campaign import costs
 
     out.mkdir(parents=True, exist_ok=True)
     table = out / "costs.json"
@@ -94,8 +94,8 @@ def run_probes(out: Path) -> int:
 def ratios(out: Path) -> int:
     """``ratios.md`` and ``ratios.json``: per env and method, seconds per env step (all its updates)
     at each H over H = 0's, with the paper's whole-run ratios (tab:computation_times) beside them."""
-    from dimreturn.costs import CostTable
-    from dimreturn.device import paper_times
+    from dimreturn.campaign.costs import CostTable
+    from dimreturn.campaign.device import paper_times
 
     table = CostTable.load(out / "costs.json")
     paper = paper_times()

@@ -4,7 +4,7 @@
 #   1. install .venv-cuda from environment-cuda.lock (make venv DEVICE=cuda: the registry, or a
 #      wheel folder given to uv as UV_FIND_LINKS);
 #   2. print the device JAX uses (stop unless it is a GPU);
-#   3. cost probes at the paper budget (dimreturn.costs.measure): H = 0, CE-oracle and Retrace at
+#   3. cost probes at the paper budget (dimreturn.campaign.costs.measure): H = 0, CE-oracle and Retrace at
 #      H = 1, 3, 5 on Hopper and InvertedPendulum, into costs.json, at most PROBE_S seconds;
 #   4. ratios.md: their seconds per env step over H = 0's, beside the paper's (CE H=5 16.5x and
 #      Retrace H=5 1.15x on Hopper);

@@ -67,7 +67,7 @@ class Ours:
         import jax
         import jax.numpy as jnp
 
-        from dimreturn.train import Train
+        from dimreturn.rl.train import Train
 
         self.config = config
         self.train = Train(config)
@@ -134,7 +134,7 @@ def learn(args) -> dict:
     import numpy as np
 
     from dimreturn.config import Config
-    from dimreturn.train import Train
+    from dimreturn.rl.train import Train
 
     overrides = {"total_steps": args.frames} if args.frames else {}
     if args.seeds:

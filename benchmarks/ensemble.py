@@ -37,8 +37,8 @@ import pandas as pd  # noqa: E402
 
 from dimreturn.analysis.aggregate import iqm  # noqa: E402
 from dimreturn.config import Config  # noqa: E402
-from dimreturn.ensemble import COMPOUNDING_HORIZONS, Ensemble  # noqa: E402
-from dimreturn.train import Train  # noqa: E402
+from dimreturn.rl.ensemble import COMPOUNDING_HORIZONS, Ensemble  # noqa: E402
+from dimreturn.rl.train import Train  # noqa: E402
 
 COMPARE_BUDGETS = {"inverted_pendulum": "paper", "cartpole_swingup": "quick"}
 MODEL_COLUMNS = ["model_loss", "model_nll", "model_mse"] + [f"compounding_error_h{h}" for h in COMPOUNDING_HORIZONS]
@@ -87,8 +87,8 @@ def _model_updates(tr: Train, cfg: Config) -> int:
 
 def compare(args) -> dict:
     """Oracle vs ensemble, SAC-CE H=3: final IQM return and run-time cost, per env."""
-    from dimreturn.sweep import run_and_store
-    from dimreturn.store import Store
+    from dimreturn.campaign.sweep import run_and_store
+    from dimreturn.campaign.store import Store
 
     out = {}
     for env in args.envs:

@@ -33,7 +33,7 @@ def worker(config_json: str) -> None:
     import jax
 
     from dimreturn.config import Config
-    from dimreturn.train import Train
+    from dimreturn.rl.train import Train
 
     kw = {"env": "inverted_pendulum", **json.loads(config_json)}
     env = kw.pop("env")

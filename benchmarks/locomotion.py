@@ -5,7 +5,7 @@
 Per task (``dimreturn.envs.locomotion``) and Brax pipeline (positional, spring, generalized):
 - simulator steps/s at batch 128 inside ``lax.scan`` (``benchmarks/envs.py``);
 - the CPU seconds of one SAC-CE (oracle) update at H = 3 and batch 256 with one env step
-  (``dimreturn.costs.measure`` on a one-env, one-seed config: the median timed segment less its
+  (``dimreturn.campaign.costs.measure`` on a one-env, one-seed config: the median timed segment less its
   evaluation, per vectorised step);
 - whether the reverse-mode gradient of a 30-step return with respect to the actions stays finite
   from states reached by random play (actor expansion back-propagates through H <= 30 steps),
@@ -54,7 +54,7 @@ def on_backend(name: str, backend: str) -> None:
 
 def update_cpu_seconds(name: str, horizon: int = 3) -> float:
     from dimreturn.config import Config
-    from dimreturn.costs import measure
+    from dimreturn.campaign.costs import measure
 
     config = Config(name, agent="sac", expansion="critic", model="oracle", horizon=horizon, budget="quick",
                     seeds=1, num_envs=1, batch_size=256, min_replay=256, total_steps=256 + 50 * 64,

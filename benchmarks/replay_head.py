@@ -21,7 +21,7 @@ field: with 2 or more seeds the shared head was slower, because XLA fused the sl
 the next update's batch gather and then copied the observation column twice per env step to
 keep old and new buffer alive; the per-seed scatter had no such copy. With 1 seed XLA turned the
 scatter into the same slice write, so all three copied. Since then the replay packs each row
-into one array (``dimreturn.replay``), which removed the copies for every seed count; run again,
+into one array (``dimreturn.rl.replay``), which removed the copies for every seed count; run again,
 this script compares the two heads on the packed replay.
 """
 
@@ -37,9 +37,9 @@ import time
 import jax
 import jax.numpy as jnp
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config
-from dimreturn.train import SEED_AXIS, Train, schedule
+from dimreturn.rl.train import SEED_AXIS, Train, schedule
 
 
 def slice_add(replay: rb.Replay, row) -> rb.Replay:

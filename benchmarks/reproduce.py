@@ -41,8 +41,8 @@ def rerun(key: str, isa: str, where: Path) -> tuple[pd.DataFrame, float]:
            "JAX_PLATFORMS": "cpu"}
     if isa != "none":
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_cpu_max_isa={isa}").strip()
-    code = ("import sys, json; from dimreturn.config import Config; from dimreturn.train import run; "
-            "from dimreturn.store import Store; c = Config.from_dict(json.loads(sys.argv[1])); "
+    code = ("import sys, json; from dimreturn.config import Config; from dimreturn.rl.train import run; "
+            "from dimreturn.campaign.store import Store; c = Config.from_dict(json.loads(sys.argv[1])); "
             "Store(sys.argv[2]).save(run(c))")
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code, config.to_json(), str(where / "store")], check=True, env=env)
@@ -84,7 +84,7 @@ def main(argv=None) -> None:
     parser.add_argument("--isa", nargs="+", default=["none", "AVX2"],
                         help="'none' (this host's) or values of --xla_cpu_max_isa (SSE4_2, AVX, AVX2, AVX512, ...)")
     args = parser.parse_args(argv)
-    from dimreturn import provenance
+    from dimreturn.campaign import provenance
 
     here = provenance.cpu_model()
     print(f"<!-- benchmarks/reproduce.py {' '.join(argv or sys.argv[1:])}; this host: {here}, "

@@ -141,7 +141,7 @@ class Compiled:
         import jax
         import jax.numpy as jnp
 
-        from dimreturn.train import Train
+        from dimreturn.rl.train import Train
 
         self.config, self.train, self.calls = config, Train(config), 0
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(config.seeds))
@@ -178,7 +178,7 @@ class Compiled:
 
 
 def ours(config) -> dict:
-    from dimreturn.train import Train
+    from dimreturn.rl.train import Train
 
     res = Train(config).run(progress=False)
     m = res.metrics
@@ -208,8 +208,8 @@ def expansion_costs(base, ce, rt, rounds: int = 7, n: int = 50) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from dimreturn import replay as rb
-    from dimreturn.train import Train
+    from dimreturn.rl import replay as rb
+    from dimreturn.rl.train import Train
 
     flops = {}
 
@@ -300,7 +300,7 @@ def _flops(jitted, *args) -> float:
 def machine() -> dict:
     import jax
 
-    from dimreturn.provenance import cpu_model, git_state
+    from dimreturn.campaign.provenance import cpu_model, git_state
 
     return dict(platform=platform.platform(), cpu=cpu_model(), cores=os.cpu_count(), device=str(jax.devices()[0]),
                 load_before=os.getloadavg()[0], jax=jax.__version__, code=git_state())

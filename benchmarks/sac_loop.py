@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from dimreturn.config import Config
-from dimreturn.train import Train
+from dimreturn.rl.train import Train
 
 
 def ms_per_transition(f, arg, n: int) -> float:

@@ -13,7 +13,7 @@ sys.path.insert(0, os.path.dirname(__file__))  # tests/toy.py
 # config, and the suite takes as long here as on a clean machine, whatever ~/.cache holds.
 _SESSION = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
 os.environ.setdefault("DIMRETURN_JAX_CACHE", os.path.join(tempfile.gettempdir(), "dimreturn-test-jax", _SESSION))
-# Runs the tests train through the sweep checkpoint (dimreturn.checkpoint) into this session's
+# Runs the tests train through the sweep checkpoint (dimreturn.rl.checkpoint) into this session's
 # folder, never into the user's ~/.cache, where a real run of the same config may be resuming.
 os.environ.setdefault("DIMRETURN_CHECKPOINTS", os.path.join(tempfile.gettempdir(), "dimreturn-test-checkpoints",
                                                             _SESSION))

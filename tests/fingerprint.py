@@ -44,8 +44,8 @@ def fingerprints() -> dict[str, dict]:
 
     from dimreturn.analysis import appendix_a
     from dimreturn.compile_cache import enable_compilation_cache
-    from dimreturn.costs import budget_configs
-    from dimreturn.train import Train
+    from dimreturn.campaign.costs import budget_configs
+    from dimreturn.rl.train import Train
 
     enable_compilation_cache()  # an unchanged program is read back instead of compiled again
 

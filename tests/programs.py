@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 
 from dimreturn.config import Config
-from dimreturn.train import Train
+from dimreturn.rl.train import Train
 
 
 def compiled_program(config: Config):

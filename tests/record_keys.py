@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 
 from dimreturn.config import BUDGET_NAMES
-from dimreturn.grids import GRIDS
+from dimreturn.campaign.grids import GRIDS
 
 PATH = Path(__file__).with_name("record_keys.json")
 

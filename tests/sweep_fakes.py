@@ -1,4 +1,4 @@
-"""Stand-ins for ``dimreturn.train.run`` and the cost table in the store, sweep and plan tests:
+"""Stand-ins for ``dimreturn.rl.train.run`` and the cost table in the store, sweep and plan tests:
 no JAX, fast, picklable.
 
 :class:`FakeRun` returns a well-formed :class:`RunResult` and leaves marker files
@@ -19,8 +19,8 @@ import numpy as np
 import pandas as pd
 
 from dimreturn.config import Config
-from dimreturn.costs import Estimate
-from dimreturn.records import RunResult, SeedFate
+from dimreturn.campaign.costs import Estimate
+from dimreturn.rl.records import RunResult, SeedFate
 
 
 def fake_result(config: Config, diverge_seed: int | None = None) -> RunResult:
@@ -111,7 +111,7 @@ def synthetic_run(config: Config, progress: bool = True) -> RunResult:
     curves of :mod:`dimreturn.analysis.synthetic`, at the config's schedule and seeds, and the Q3
     columns for a target-analysis run): executes a budget's pages without training anything."""
     from dimreturn.analysis import synthetic
-    from dimreturn.records import CONTINUOUS_METRICS, DQN_METRICS
+    from dimreturn.rl.records import CONTINUOUS_METRICS, DQN_METRICS
 
     # The synthetic table stores H = 0 once per agent beside any method's runs: ask for one.
     method, horizon = (config.method, config.horizon) if config.horizon else (f"{config.agent}-retrace", 1)
@@ -138,12 +138,12 @@ def synthetic_run(config: Config, progress: bool = True) -> RunResult:
 
 
 def probe_worker_that_dies_on_the_baseline(config_dict: dict, send) -> None:
-    """A cost-probe worker (dimreturn.costs.measure_missing): the H = 0 run's process is killed
+    """A cost-probe worker (dimreturn.campaign.costs.measure_missing): the H = 0 run's process is killed
     before it answers; every other config answers with a made-up probe at once."""
     import dataclasses
     import signal
 
-    from dimreturn.costs import Probe
+    from dimreturn.campaign.costs import Probe
 
     config = Config.from_dict(config_dict)
     if config.horizon == 0:

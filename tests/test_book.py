@@ -35,7 +35,7 @@ BUDGET = "smoke"
 #: Two halves of about equal training work at smoke: (notebook, xdist group), in execution order.
 #: Half "a" starts on sac_main, half "b" on dqn_main; where both need a grid (sac_main for
 #: diminishing_returns and discount, ddpg_main for gradients and target_variance) they split its
-#: runs, each training what the other is not (dimreturn.plan.Queue); "a" adds the Q3 run, "b"
+#: runs, each training what the other is not (dimreturn.campaign.plan.Queue); "a" adds the Q3 run, "b"
 #: the particle runs.
 ORDER = [("diminishing_returns", "a"), ("budgets", "b"), ("preliminaries", "b"), ("gradients", "a"),
          ("discrete", "b"), ("target_distributions", "a"), ("discount", "b"), ("model_error", "a"),
@@ -85,7 +85,7 @@ def test_page_narrows_overrides_to_each_grid_and_refuses_unpromised_figures(tmp_
 
     page = book.Page("discount", budget=BUDGET, results=tmp_path, run_fn=quick_run,
                      envs=["inverted_pendulum", "hopper"], horizons=[0, 3, 7])
-    assert page.overrides_for(__import__("dimreturn.grids").grids.GRIDS["discount"]) == dict(
+    assert page.overrides_for(__import__("dimreturn.campaign.grids").campaign.grids.GRIDS["discount"]) == dict(
         envs=["inverted_pendulum"], horizons=[0, 3], seeds=None)
     with pytest.raises(ValueError, match="promises"):
         page.show(None, "not_a_figure")
@@ -104,7 +104,7 @@ def test_a_failed_run_stops_the_page(tmp_path):
 def test_a_record_trained_from_a_page_is_written_once(tmp_path, monkeypatch):
     from sweep_fakes import FakeRun
 
-    from dimreturn.store import Store
+    from dimreturn.campaign.store import Store
 
     saved, save = [], Store.save
 
@@ -184,7 +184,7 @@ def test_a_dry_run_of_the_book_reports_a_corrupt_record_and_moves_nothing(tmp_pa
     from sweep_fakes import fake_result
 
     from dimreturn.cli import main
-    from dimreturn.store import CorruptRecordWarning, Store
+    from dimreturn.campaign.store import CorruptRecordWarning, Store
 
     store = tmp_path / "results"
     config = driver.grid_configs("quick")["sac_main"][0]

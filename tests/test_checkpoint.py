@@ -1,4 +1,4 @@
-"""Checkpoint and resume (dimreturn.checkpoint): a run SIGKILLed at a random moment, or while
+"""Checkpoint and resume (dimreturn.rl.checkpoint): a run SIGKILLed at a random moment, or while
 writing a checkpoint, and run again gives the record of an uninterrupted run, bit for bit; a
 checkpoint of another run or code is not resumed; a stored record removes the checkpoint.
 
@@ -24,11 +24,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dimreturn import checkpoint, replay as rb, train
-from dimreturn.checkpoint import Checkpoint
+from dimreturn.rl import checkpoint, replay as rb, train
+from dimreturn.rl.checkpoint import Checkpoint
 from dimreturn.config import Config
-from dimreturn.store import Store
-from dimreturn.sweep import run_and_store
+from dimreturn.campaign.store import Store
+from dimreturn.campaign.sweep import run_and_store
 
 # More intervals than the smoke budget's two, so that a kill lands between checkpoints. The DQN
 # run's replay (32 rows) wraps around; the SAC run's (512 rows) stays partly filled. The SAC run's
@@ -40,7 +40,7 @@ DQN = Config("breakout", agent="dqn", budget="smoke", max_replay=32, num_evals=8
 DRIVER = """
 import json, sys
 from dimreturn.config import Config
-from dimreturn.sweep import run_and_store
+from dimreturn.campaign.sweep import run_and_store
 outcome = run_and_store(Config.from_dict(json.loads(sys.argv[1])), sys.argv[2])
 print(outcome.status, outcome.error)
 """
@@ -201,7 +201,7 @@ def test_run_and_store_removes_the_checkpoint_once_the_record_is_stored(tmp_path
 
 
 def test_a_checkpoints_progress_shortens_the_runs_estimate(tmp_path, monkeypatch):
-    from dimreturn import costs
+    from dimreturn.campaign import costs
 
     monkeypatch.setenv(checkpoint.ROOT_ENV, str(tmp_path / "checkpoints"))
     whole = costs.Estimate(compile_s=10.0, run_s=100.0, source="measured")

@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config
-from dimreturn.factories import make_agent
-from dimreturn.train import SEED_AXIS, Train
+from dimreturn.rl.factories import make_agent
+from dimreturn.rl.train import SEED_AXIS, Train
 from toy import LinearEnv
 
 
@@ -176,7 +176,7 @@ def test_the_gradient_std_flags_an_update_before_a_parameter_can_overflow():
     """Why no parameter is checked (``Train.update``): a finite gradient element whose square
     overflows float32 already makes the gradient's std non-finite; NaN and inf elements make
     every statistic non-finite."""
-    from dimreturn.train_utils import grad_stats
+    from dimreturn.rl.train_utils import grad_stats
 
     grads = {"w": jnp.zeros((16, 16)), "b": jnp.zeros(16)}
 
@@ -192,7 +192,7 @@ def test_the_gradient_std_flags_an_update_before_a_parameter_can_overflow():
 def test_the_gradient_statistics_are_those_of_all_parameters_as_one_vector():
     """``grad_stats`` sums leaf by leaf; the numbers are numpy's over the concatenated gradient
     (in float64), for leaves of different shapes, sizes and offsets."""
-    from dimreturn.train_utils import grad_stats
+    from dimreturn.rl.train_utils import grad_stats
 
     k = jax.random.split(jax.random.PRNGKey(3), 3)
     grads = {"w": 0.01 * jax.random.normal(k[0], (64, 32)) + 0.003, "b": jax.random.normal(k[1], (32,)) - 0.5,

@@ -1,6 +1,6 @@
-"""The agent and model contracts (:mod:`dimreturn.contracts`): a toy agent and a toy learned
+"""The agent and model contracts (:mod:`dimreturn.rl.contracts`): a toy agent and a toy learned
 model, written against the protocols alone and built by their factories, go through
-:class:`~dimreturn.train.Train`; every agent and model implements its protocol with the
+:class:`~dimreturn.rl.train.Train`; every agent and model implements its protocol with the
 protocol's signatures, and is made by the factory that the config names."""
 
 from __future__ import annotations
@@ -14,15 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config
-from dimreturn.contracts import SNAPSHOT_FIELDS, Agent, DynamicsModel, schedule
-from dimreturn.continuous import ContinuousAgent
-from dimreturn.dqn import DQNAgent
-from dimreturn.ensemble import Ensemble
-from dimreturn.factories import AGENTS, MODELS, make_agent, make_model
-from dimreturn.models import NoModel, Oracle
-from dimreturn.train import Train
+from dimreturn.rl.contracts import SNAPSHOT_FIELDS, Agent, DynamicsModel, schedule
+from dimreturn.rl.continuous import ContinuousAgent
+from dimreturn.rl.dqn import DQNAgent
+from dimreturn.rl.ensemble import Ensemble
+from dimreturn.rl.factories import AGENTS, MODELS, make_agent, make_model
+from dimreturn.rl.models import NoModel, Oracle
+from dimreturn.rl.train import Train
 from toy import LinearEnv, ToyAgent, ToyModel
 
 
@@ -56,7 +56,7 @@ def test_every_agent_and_model_implements_its_protocol_with_its_signatures(cls, 
 ])
 def test_the_config_names_the_factories_of_its_agent_and_model(config):
     """One kind of factory: ``Train`` builds the agent and model that
-    :data:`dimreturn.factories.AGENTS` and :data:`~dimreturn.factories.MODELS` name for the
+    :data:`dimreturn.rl.factories.AGENTS` and :data:`~dimreturn.rl.factories.MODELS` name for the
     config, the agent holding the run's model."""
     tr = Train(config)
     assert type(tr.model) is {None: NoModel, "oracle": Oracle, "ensemble": Ensemble}[config.model]

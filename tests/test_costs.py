@@ -6,10 +6,10 @@ import dataclasses
 
 import pytest
 
-from dimreturn import costs
+from dimreturn.campaign import costs
 from dimreturn.config import Config
-from dimreturn.costs import CostTable, Probe, estimate, family, kind, probe_set
-from dimreturn.train import schedule
+from dimreturn.campaign.costs import CostTable, Probe, estimate, family, kind, probe_set
+from dimreturn.rl.train import schedule
 
 
 def probe(config: Config, step_s: float, compile_s: float = 30.0, start_s: float = 2.0, eval_s: float = 0.5) -> Probe:
@@ -170,7 +170,7 @@ def test_the_measured_tables_are_package_data_found_without_a_checkout(monkeypat
     from pathlib import Path
 
     import dimreturn
-    from dimreturn import flops
+    from dimreturn.campaign import flops
 
     monkeypatch.delenv("DIMRETURN_COSTS", raising=False)
     monkeypatch.delenv("DIMRETURN_FLOPS", raising=False)

@@ -10,12 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from dimreturn import device as dev
-from dimreturn import sweep as sweep_module
+from dimreturn.campaign import device as dev
+from dimreturn.campaign import sweep as sweep_module
 from dimreturn.cli import main as dimreturn_main
 from dimreturn.config import Config
-from dimreturn.costs import CostTable, Probe
-from dimreturn.store import Store
+from dimreturn.campaign.costs import CostTable, Probe
+from dimreturn.campaign.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).parent

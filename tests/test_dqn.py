@@ -20,11 +20,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dimreturn import envs, replay as rb
+from dimreturn import envs
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config
-from dimreturn.dqn import PatchConv, greedy_retrace_target, greedy_traces
-from dimreturn.records import DQN_METRICS
-from dimreturn.train import Train
+from dimreturn.rl.dqn import PatchConv, greedy_retrace_target, greedy_traces
+from dimreturn.rl.records import DQN_METRICS
+from dimreturn.rl.train import Train
 from programs import compiled_program
 
 SECOND_GAME = "freeway"  # the book's second smoke game (grids.py)
@@ -217,8 +218,9 @@ def check_finite(result):
 
 
 def test_cli_runs_dqn_and_stores_its_record(tmp_path, monkeypatch, capsys):
-    from dimreturn import cli, sweep
-    from dimreturn.store import Store
+    from dimreturn import cli
+    from dimreturn.campaign import sweep
+    from dimreturn.campaign.store import Store
 
     monkeypatch.setenv("DIMRETURN_JAX_CACHE", "off")
     monkeypatch.setattr(sweep, "train_run", fast_run)

@@ -8,10 +8,10 @@ import pytest
 from scipy import stats
 
 from dimreturn.config import Config, EnsembleHyper
-from dimreturn.ensemble import (COMPOUNDING_HORIZONS, Ensemble, Holdout, gaussian_nll, mixture_nll,
+from dimreturn.rl.ensemble import (COMPOUNDING_HORIZONS, Ensemble, Holdout, gaussian_nll, mixture_nll,
                                 open_loop_error, soft_bound, training_objective)
-from dimreturn.models import Oracle
-from dimreturn.train import Train
+from dimreturn.rl.models import Oracle
+from dimreturn.rl.train import Train
 from toy import LinearEnv
 
 ENSEMBLE_COLUMNS = ["model_loss", "model_nll", "model_mse"] + [f"compounding_error_h{h}" for h in COMPOUNDING_HORIZONS]

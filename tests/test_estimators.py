@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from dimreturn.estimators import alive_mask, expansion_target, n_step_return, retrace_target
+from dimreturn.rl.estimators import alive_mask, expansion_target, n_step_return, retrace_target
 
 F, T = False, True
 

@@ -1,4 +1,4 @@
-"""The jaxpr FLOP counter (:mod:`dimreturn.flops`) against hand counts and XLA, and the FLOPs of
+"""The jaxpr FLOP counter (:mod:`dimreturn.campaign.flops`) against hand counts and XLA, and the FLOPs of
 one update of smoke configs."""
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dimreturn import flops
+from dimreturn.campaign import flops
 from dimreturn.analysis import beyond, tidy
 from dimreturn.config import Config
-from dimreturn.grids import GRIDS
-from dimreturn.models import MODEL_SCOPE
+from dimreturn.campaign.grids import GRIDS
+from dimreturn.rl.models import MODEL_SCOPE
 
 
 def _mlp_loss(p, x, y):
@@ -186,10 +186,10 @@ def test_the_committed_table_is_what_a_trace_gives_now():
         pytest.skip("the package's measured/flops.json was traced with other package versions (it is not read)")
     for grid, method in (("sac_main", "sac-ce-oracle"), ("dqn_main", "dqn")):
         config = next(c for c in GRIDS[grid].configs("smoke") if c.method == method)
-        assert config.key in table.counts, "regenerate it: python -m dimreturn.flops --write"
+        assert config.key in table.counts, "regenerate it: python -m dimreturn.campaign.flops --write"
         fresh = flops.trace_count(config)
         assert dataclasses.replace(table.counts[config.key], trace_s=0.0) == dataclasses.replace(fresh, trace_s=0.0), \
-            "the update's count changed: python -m dimreturn.flops --write"
+            "the update's count changed: python -m dimreturn.campaign.flops --write"
         assert flops.flops_per_update(config) == float(fresh.flops)
 
 

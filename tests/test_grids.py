@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 
 from dimreturn.config import CONTINUOUS_ENVS, DISCRETE_ENVS, Config, TargetAnalysis, parse_method
-from dimreturn.grids import GRIDS, Grid, get_grid
+from dimreturn.campaign.grids import GRIDS, Grid, get_grid
 
 
 def keys(configs):
@@ -133,7 +133,7 @@ def test_quick_cells_are_the_ones_the_findings_need():
 
 
 def test_the_quick_cut_is_listed_and_every_cut_run_is_a_cell_the_findings_asked_for():
-    from dimreturn.grids import cut_cells
+    from dimreturn.campaign.grids import cut_cells
 
     cut = cut_cells("quick")
     assert set(cut) <= set(GRIDS) and cut_cells("paper") == {} and cut_cells("smoke") == {}
@@ -151,7 +151,7 @@ def test_the_quick_cut_is_listed_and_every_cut_run_is_a_cell_the_findings_asked_
 
 def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with_probes_on_the_baselines():
     from dimreturn.config import Probes
-    from dimreturn.grids import CAMPAIGN, QUICK_PROBED, campaign_configs, cut_cells
+    from dimreturn.campaign.grids import CAMPAIGN, QUICK_PROBED, campaign_configs, cut_cells
 
     runs = campaign_configs("quick")
     assert campaign_configs("smoke") == campaign_configs("paper") == []
@@ -176,7 +176,7 @@ def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with
 
 def test_a_scope_puts_probes_on_the_plain_runs_of_its_probed_envs_only():
     from dimreturn.config import Probes
-    from dimreturn.grids import Scope
+    from dimreturn.campaign.grids import Scope
 
     grid = GRIDS["sac_main"]
     scoped = dataclasses.replace(grid, scopes={"quick": Scope(cells={"hopper": {"retrace": (0, 3)},

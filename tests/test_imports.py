@@ -74,7 +74,7 @@ def test_the_cycle_finder_finds_a_cycle():
 
 def test_the_graph_sees_lazy_imports():
     graph = import_graph()
-    assert "dimreturn.costs" in graph["dimreturn.plan"] or "dimreturn.plan" in graph["dimreturn.costs"]
+    assert "dimreturn.campaign.plan" in graph["dimreturn.campaign.costs"]  # inside a function
     assert "dimreturn.config" in graph["dimreturn.analysis.labels"]
 
 
@@ -87,3 +87,25 @@ def test_the_verdicts_need_no_plotting_library():
     graph = import_graph()
     for module in ("dimreturn.analysis.findings", "dimreturn.analysis.narrative", "dimreturn.analysis.beyond"):
         assert "dimreturn.analysis.figures" not in graph[module], module
+
+
+#: The floors, bottom first: a module may import its own floor and the floors below.
+FLOORS = (("dimreturn.config", "dimreturn.files", "dimreturn.compile_cache", "dimreturn.envs"),
+          ("dimreturn.rl",), ("dimreturn.campaign",), ("dimreturn.analysis",), ("dimreturn.book", "dimreturn.cli"))
+
+
+def floor(module: str) -> int:
+    for i, prefixes in enumerate(FLOORS):
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return i
+    raise AssertionError(f"{module} is on no floor: add it to FLOORS")
+
+
+def test_no_arrow_points_up_a_floor():
+    """config and envs, then rl (what trains), campaign (what plans, runs and stores many runs),
+    analysis, then the book and the command line: each imports only its floor and those below."""
+    up = [f"{m} -> {d}" for m, deps in import_graph().items() if m != "dimreturn"
+          for d in deps if floor(d) > floor(m)]
+    assert up == [], "imports up a floor: " + "; ".join(sorted(up))
+    # The control: the test sees an arrow up.
+    assert floor("dimreturn.campaign.sweep") > floor("dimreturn.rl.train")

@@ -10,15 +10,15 @@ import pytest
 from tqdm import tqdm
 
 from dimreturn import cli as dimreturn_cli
-from dimreturn import sweep as sweep_module
+from dimreturn.campaign import sweep as sweep_module
 from dimreturn.book import driver
 from dimreturn.book.chapters import CHAPTER_BY_NAME
-from dimreturn.costs import Estimate
-from dimreturn.grids import GRIDS
-from dimreturn.plan import plan_deadline
-from dimreturn.store import Store
+from dimreturn.campaign.costs import Estimate
+from dimreturn.campaign.grids import GRIDS
+from dimreturn.campaign.plan import plan_deadline
+from dimreturn.campaign.store import Store
 from dimreturn.config import describe
-from dimreturn.sweep import sweep
+from dimreturn.campaign.sweep import sweep
 
 from sweep_fakes import FakeRun, fake_result, hours_estimate
 from test_sweep import cli

@@ -1,4 +1,4 @@
-"""The checkpoint probes of Q4 and Q5 (dimreturn.probes) against hand computation: the
+"""The checkpoint probes of Q4 and Q5 (dimreturn.rl.probes) against hand computation: the
 actor-expansion gradient's std against central finite differences of the objective rolled out
 by hand in float64, the critic-expansion target's variance and bias against their closed form
 on a linear-Gaussian system, the config's validation, and a smoke run with probes."""
@@ -14,8 +14,8 @@ import pytest
 
 from dimreturn.config import Config, ContinuousHyper, Probes
 from dimreturn.envs.base import EnvState
-from dimreturn.probes import CheckpointProbes
-from dimreturn.train import Train
+from dimreturn.rl.probes import CheckpointProbes
+from dimreturn.rl.train import Train
 from toy import LinearEnv
 
 HIDDEN = (8,)  # small networks: the finite differences perturb every policy parameter
@@ -212,7 +212,7 @@ def test_probes_are_part_of_the_key_only_when_set_and_survive_a_round_trip():
 
 # ----- a run with probes ---------------------------------------------------------------------
 def test_the_probes_measure_at_every_every_th_checkpoint_and_at_the_last():
-    from dimreturn.probes import probed
+    from dimreturn.rl.probes import probed
 
     assert [i for i in range(1, 51) if probed(5, i, 50)] == list(range(5, 51, 5))
     assert [i for i in range(1, 11) if probed(3, i, 10)] == [3, 6, 9, 10]
@@ -225,7 +225,7 @@ def test_a_smoke_run_with_probes_adds_finite_columns_and_trains_on_the_same_numb
     NaN at the first of the two checkpoints (not probed) and finite at the last; the training
     metrics those of the same run without probes (same keys for training: the probes' are
     folded out apart), equal to float32 rounding (XLA rounds the larger program's updates
-    otherwise, see dimreturn.probes)."""
+    otherwise, see dimreturn.rl.probes)."""
     probed = Config("inverted_pendulum", budget="smoke", probes=SMOKE)
     result = Train(probed).run(progress=False)
     plain = Train(Config("inverted_pendulum", budget="smoke")).run(progress=False)

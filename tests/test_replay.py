@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 
 
 def filled(capacity, num_envs, writes):

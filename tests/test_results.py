@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from dimreturn.config import Config
-from dimreturn.costs import budget_configs
-from dimreturn.store import Store
+from dimreturn.campaign.costs import budget_configs
+from dimreturn.campaign.store import Store
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 KEYS = Store(RESULTS).keys()

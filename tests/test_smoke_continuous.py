@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from dimreturn.config import Config
-from dimreturn.records import CONTINUOUS_METRICS
+from dimreturn.rl.records import CONTINUOUS_METRICS
 from programs import compiled_program
 
 EXPANSIONS = [("none", 0), ("critic", 3), ("actor", 3), ("retrace", 3)]

@@ -13,13 +13,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dimreturn import provenance
+from dimreturn.campaign import provenance
 import dataclasses
 
 from dimreturn.config import (ABSENT, SCHEMA_VERSION, Config, ContinuousHyper, DQNHyper, EnsembleHyper, Probes,
                               TargetAnalysis, optional)
-from dimreturn.grids import GRIDS
-from dimreturn.store import CorruptRecordWarning, ID_COLUMNS, Store, StoreNotWritable
+from dimreturn.campaign.grids import GRIDS
+from dimreturn.campaign.store import CorruptRecordWarning, ID_COLUMNS, Store, StoreNotWritable
 
 from sweep_fakes import fake_result
 
@@ -204,7 +204,7 @@ def test_process_killed_mid_write_leaves_no_record(tmp_path):
         sys.path.insert(0, {str(TESTS)!r})
         from sweep_fakes import fake_result
         from dimreturn.config import Config
-        from dimreturn.store import Store
+        from dimreturn.campaign.store import Store
         os.rename = lambda *a: os._exit(9)
         Store({str(tmp_path)!r}).save(fake_result(Config.from_dict({BASE.to_dict()!r})))
     """)

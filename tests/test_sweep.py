@@ -20,12 +20,12 @@ from pathlib import Path
 
 import pytest
 
-from dimreturn import sweep as sweep_module
+from dimreturn.campaign import sweep as sweep_module
 from dimreturn.cli import main as dimreturn_main
-from dimreturn.grids import GRIDS
-from dimreturn.store import CorruptRecordWarning, Store
+from dimreturn.campaign.grids import GRIDS
+from dimreturn.campaign.store import CorruptRecordWarning, Store
 from dimreturn.config import describe
-from dimreturn.sweep import ClusterOptions, sweep
+from dimreturn.campaign.sweep import ClusterOptions, sweep
 
 from sweep_fakes import FakeRun, markers
 
@@ -125,7 +125,7 @@ SWEEP_SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
 from sweep_fakes import FakeRun
-from dimreturn.sweep import sweep
+from dimreturn.campaign.sweep import sweep
 summary = sweep("sac_main", "smoke", results={results!r}, jobs={jobs}, compilation_cache=False, progress=False,
                 horizons=[0, 1, 3], methods={methods!r}, run_fn=FakeRun({markers!r}, seconds={seconds}, block_at={block_at}))
 sys.exit(0 if summary.ok else 1)
@@ -286,7 +286,7 @@ from pathlib import Path
 signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.path.insert(0, {tests!r})
 from sweep_fakes import FakeRun, hours_estimate
-from dimreturn.sweep import sweep
+from dimreturn.campaign.sweep import sweep
 markers = Path({markers!r})
 
 def interrupt():  # Ctrl-C once both workers are in a run
@@ -556,7 +556,7 @@ def test_python_dash_m_entry_point(tmp_path):
 
 @pytest.fixture
 def no_training(monkeypatch):
-    """dimreturn.train.run replaced by one that fails the test: a refused command trains nothing."""
+    """dimreturn.rl.train.run replaced by one that fails the test: a refused command trains nothing."""
     def refuse(config, progress=False):
         raise AssertionError(f"trained {describe(config)} although the command is refused")
 

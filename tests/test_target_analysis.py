@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy.stats import wasserstein_distance
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config, TargetAnalysis
-from dimreturn.models import Oracle
-from dimreturn.target_analysis import measure_batch, wasserstein_1
-from dimreturn.train import Train
+from dimreturn.rl.models import Oracle
+from dimreturn.rl.target_analysis import measure_batch, wasserstein_1
+from dimreturn.rl.train import Train
 from toy import LinearEnv
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dimreturn.config import Config
-from dimreturn.train import Train
+from dimreturn.rl.train import Train
 from toy import LinearEnv
 
 

@@ -63,11 +63,11 @@ class LinearEnv(Env):
 
 
 class ToyModel:
-    """A learned linear model ``s' = W [s, a]`` behind :class:`dimreturn.contracts.DynamicsModel`,
+    """A learned linear model ``s' = W [s, a]`` behind :class:`dimreturn.rl.contracts.DynamicsModel`,
     trained by one gradient step at pretraining and at each fit. Its parameters count the fits
     and mark the pretraining, its optimiser state counts the gradient steps, and it asks the
     replay to keep the snapshot of ``s`` (``replay_fields``): a test sees every lifecycle call.
-    Its constructor is a :data:`dimreturn.contracts.ModelFactory` (of the config and schedule it
+    Its constructor is a :data:`dimreturn.rl.contracts.ModelFactory` (of the config and schedule it
     reads nothing)."""
 
     needs_snapshots = False
@@ -98,7 +98,7 @@ class ToyModel:
         return jnp.mean(jnp.square(x @ W.T - batch["next_obs"]))
 
     def _sgd(self, params, replay, key):
-        from dimreturn import replay as rb
+        from dimreturn.rl import replay as rb
 
         W = params["W"] - self.lr * jax.grad(self._loss)(params["W"], rb.sample(replay, key, self.batch))
         return {**params, "W": W}
@@ -112,7 +112,7 @@ class ToyModel:
         return {**self._sgd(params, replay, key), "fits": params["fits"] + 1}, opt + 1, {}
 
     def metrics(self, params, norm, replay, key):
-        from dimreturn import replay as rb
+        from dimreturn.rl import replay as rb
 
         del norm
         return {"toy_model_mse": self._loss(params["W"], rb.sample(replay, key, 64)),
@@ -120,10 +120,10 @@ class ToyModel:
 
 
 class ToyAgent:
-    """A linear critic ``Q(s) = w . s`` behind :class:`dimreturn.contracts.Agent`: uniform
+    """A linear critic ``Q(s) = w . s`` behind :class:`dimreturn.rl.contracts.Agent`: uniform
     behaviour, the zero action in evaluation, and one TD step per update toward the H-step
-    target through the model (:func:`dimreturn.estimators.expansion_target`). Its constructor is
-    a :data:`dimreturn.contracts.AgentFactory` (``functools.partial`` sets the rest); of the
+    target through the model (:func:`dimreturn.rl.estimators.expansion_target`). Its constructor is
+    a :data:`dimreturn.rl.contracts.AgentFactory` (``functools.partial`` sets the rest); of the
     config it reads nothing."""
 
     replay_fields = {"next_snapshot": False}
@@ -161,8 +161,8 @@ class ToyAgent:
     def critic_target(self, state, model, norm, batch, key):
         """``[B]`` H-step targets: the replayed transition, then ``H`` model steps of the zero
         policy; one particle (variance zero)."""
-        from dimreturn.estimators import expansion_target
-        from dimreturn.models import rollout
+        from dimreturn.rl.estimators import expansion_target
+        from dimreturn.rl.models import rollout
 
         policy = self.target_policy(state, norm)
 
@@ -175,7 +175,7 @@ class ToyAgent:
         return y, jnp.zeros(B)
 
     def update(self, state, model, norm, replay, key, step):
-        from dimreturn import replay as rb
+        from dimreturn.rl import replay as rb
 
         del step
         k_batch, k_target = jax.random.split(key)

@@ -9,7 +9,7 @@ grid) before anything is compiled, and the results store is checked writable bef
 trains; a bad one exits with status 2 and one line naming the option.
 
 Before anything trains, ``sweep`` and ``book`` print the device JAX will use and, at the paper
-budget, the missing runs' device-hours (:mod:`dimreturn.device`); they refuse the paper budget on
+budget, the missing runs' device-hours (:mod:`dimreturn.campaign.device`); they refuse the paper budget on
 a CPU without ``--yes`` (status 2, one line with the estimate, nothing compiled or written).
 """
 
@@ -69,7 +69,7 @@ def _writable(command: str, option: str, where: str | Path, dry_run: bool = Fals
     """Whether the results store at ``where`` can hold records; if not, one line on stderr says
     why, naming ``option`` (the command then exits 2, before any training). ``dry_run``: the
     same answer, found without creating anything."""
-    from dimreturn.store import Store, StoreNotWritable
+    from dimreturn.campaign.store import Store, StoreNotWritable
 
     try:
         Store(where, read_only=dry_run).check_writable()
@@ -94,9 +94,9 @@ def add_budget_option(p: argparse.ArgumentParser) -> None:
 
 def add_pool_options(p: argparse.ArgumentParser, jobs_default: int, jobs_help: str) -> None:
     """What ``sweep`` and ``book`` share: ``--budget``, ``--results``, ``--executor`` (the one
-    list, :data:`dimreturn.sweep.EXECUTORS`), ``--jobs``, ``--hours``, ``--dry-run`` and the
+    list, :data:`dimreturn.campaign.sweep.EXECUTORS`), ``--jobs``, ``--hours``, ``--dry-run`` and the
     hidden ``--run-fn``/``--estimate-fn``."""
-    from dimreturn.sweep import EXECUTORS
+    from dimreturn.campaign.sweep import EXECUTORS
 
     add_budget_option(p)
     p.add_argument("--results", default="results", help="results store directory (default: results)")
@@ -131,7 +131,7 @@ def device_and_cost(command: str, args: argparse.Namespace, plan: dict[str, Any]
     ``missing()`` lists; set ``plan["estimate"]`` to the device's estimator unless ``--estimate-fn``
     gave one. Returns the lines printed, or 2 (after one line on stderr) where JAX cannot start,
     or where the paper budget would train on a CPU without ``--yes`` (not for ``--dry-run``)."""
-    from dimreturn import device as dev
+    from dimreturn.campaign import device as dev
 
     if cluster is not None and args.executor == "slurm":
         env = f"environment {cluster.task_python() or sys.executable}"
@@ -197,7 +197,7 @@ def run_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """Run ``dimreturn run``: 0 if the record is stored (now or before), 1 if the run failed,
     2 for bad arguments."""
     from dimreturn.config import Config
-    from dimreturn.sweep import run_and_store
+    from dimreturn.campaign.sweep import run_and_store
 
     if args.model is not None and args.expansion not in MODEL_BASED:
         print(f"dimreturn run: error: argument --model: allowed only with --expansion {' or '.join(MODEL_BASED)} "
@@ -231,8 +231,8 @@ def run_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 # ----- dimreturn sweep ---------------------------------------------------------------------------
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
-    from dimreturn.grids import GRIDS
-    from dimreturn.sweep import DEVICES, ClusterOptions
+    from dimreturn.campaign.grids import GRIDS
+    from dimreturn.campaign.sweep import DEVICES, ClusterOptions
 
     p = subparsers.add_parser(
         "sweep", help="run a named grid of the paper into the results store",
@@ -240,7 +240,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                     "estimate first. A killed sweep resumes when started again.")
     p.add_argument("grid", choices=[*GRIDS, "campaign"],
                    help="the figure's grid, or campaign: the cells the quick grids take in once their records are "
-                        "committed (dimreturn.grids.CAMPAIGN; --envs, --methods and --horizons narrow it)")
+                        "committed (dimreturn.campaign.grids.CAMPAIGN; --envs, --methods and --horizons narrow it)")
     add_pool_options(p, 1, "runs at a time (local: >1 runs each in a subprocess; submitit-local: processes)")
     p.add_argument("--envs", nargs="+", help="only these envs of the grid")
     p.add_argument("--horizons", nargs="+", type=int, help="only these horizons of the grid")
@@ -270,12 +270,12 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
 def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """Run ``dimreturn sweep``; 0 if no run failed, 1 if some failed, 2 for bad arguments, 130
     when interrupted (143 for SIGTERM)."""
-    from dimreturn.grids import get_grid
-    from dimreturn.sweep import ClusterOptions, dry_run, sweep
+    from dimreturn.campaign.grids import get_grid
+    from dimreturn.campaign.sweep import ClusterOptions, dry_run, sweep
 
     overrides = dict(envs=args.envs, horizons=args.horizons, methods=args.methods, gammas=args.gammas,
                      seeds=args.seeds)
-    from dimreturn.store import Store
+    from dimreturn.campaign.store import Store
 
     now = time.time()
     plan = planning(args, parser, now)
@@ -327,15 +327,15 @@ def sweep_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
 def _campaign(args: argparse.Namespace, parser: argparse.ArgumentParser, plan: dict[str, Any], now: float,
               overrides: dict[str, Any]) -> int:
-    """``sweep campaign``: the runs of :func:`dimreturn.grids.campaign_configs`, on the local executor."""
-    from dimreturn.grids import campaign_configs
-    from dimreturn.plan import hours, plan_deadline
-    from dimreturn.store import Store
-    from dimreturn.sweep import run_configs
+    """``sweep campaign``: the runs of :func:`dimreturn.campaign.grids.campaign_configs`, on the local executor."""
+    from dimreturn.campaign.grids import campaign_configs
+    from dimreturn.campaign.plan import hours, plan_deadline
+    from dimreturn.campaign.store import Store
+    from dimreturn.campaign.sweep import run_configs
 
     given = [f"--{axis}" for axis in ("gammas", "seeds") if overrides[axis] is not None]
     if given:
-        parser.error(f"sweep campaign takes no {', '.join(given)}: its cells are dimreturn.grids.CAMPAIGN")
+        parser.error(f"sweep campaign takes no {', '.join(given)}: its cells are dimreturn.campaign.grids.CAMPAIGN")
     if args.budget != "quick":
         parser.error(f"sweep campaign: --budget {args.budget} is not allowed; allowed: quick (the campaign is "
                      "quick's; the other budgets' grids hold these cells already)")
@@ -402,8 +402,8 @@ def book_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error("argument --hours: allowed only with --train-only or --dry-run (the notebooks train "
                      "without a deadline)")
     if args.run_fn and not args.train_only:
-        parser.error("argument --run-fn: allowed only with --train-only (the notebooks train with dimreturn.train.run)")
-    from dimreturn.store import Store
+        parser.error("argument --run-fn: allowed only with --train-only (the notebooks train with dimreturn.rl.train.run)")
+    from dimreturn.campaign.store import Store
 
     now = time.time()
     plan = planning(args, parser, now)

@@ -43,8 +43,8 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
 def measured_table(name: str, variable: str) -> Path:
     """``$variable`` if set, else the measured table ``name`` shipped inside the package
     (``dimreturn/measured/``, declared package data: the same path in a checkout, an editable
-    install and an installed wheel). ``python -m dimreturn.costs measure`` and
-    ``python -m dimreturn.flops --write`` write there, so a checkout commits what they measured."""
+    install and an installed wheel). ``python -m dimreturn.campaign.costs measure`` and
+    ``python -m dimreturn.campaign.flops --write`` write there, so a checkout commits what they measured."""
     if os.environ.get(variable):
         return Path(os.environ[variable])
     return Path(__file__).resolve().parent / "measured" / name

@@ -4,9 +4,9 @@
 ``c_t`` is 1 and the Retrace target (``eq:n_step_retrace``) reduces to the H-step value
 expansion (``eq:n_step_q``). The unit tests check the identity on random numbers; this module
 checks it on the real thing: windows of ``H + 1`` consecutive transitions sampled from a replay
-buffer (:mod:`dimreturn.replay`) that a SAC agent filled by acting in the simulator, with the
+buffer (:mod:`dimreturn.rl.replay`) that a SAC agent filled by acting in the simulator, with the
 agent's own critic, policy and temperature, through the library's own estimators
-(:func:`~dimreturn.estimators.retrace_target`, :func:`~dimreturn.estimators.expansion_target`).
+(:func:`~dimreturn.rl.estimators.retrace_target`, :func:`~dimreturn.rl.estimators.expansion_target`).
 
 Single-sample form: the identity is exact sample by sample when ``V(s_t)`` for ``t = 1..H`` is
 evaluated at the replayed (policy-sampled) action, ``V(s_t) = Q(s_t, a_t) - alpha log pi(a_t|s_t)``
@@ -31,10 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config
-from dimreturn.estimators import expansion_target, retrace_target
-from dimreturn.networks import Normalizer, tanh_log_prob
+from dimreturn.rl.estimators import expansion_target, retrace_target
+from dimreturn.rl.networks import Normalizer, tanh_log_prob
 
 #: Behaviour policies of the two data sets.
 ON_POLICY, UNIFORM = "on-policy (mu = pi)", "off-policy (uniform warm-up mu)"
@@ -43,8 +43,8 @@ ON_POLICY, UNIFORM = "on-policy (mu = pi)", "off-policy (uniform warm-up mu)"
 def _collect(train, agent_state, norm, key, num_envs: int, steps: int, on_policy: bool) -> rb.Replay:
     """``steps`` vectorised env steps of ``num_envs`` envs into a fresh replay, acting with the
     agent's policy (``on_policy``) or the uniform warm-up policy: the training loop's own
-    collection step (:meth:`~dimreturn.train.Train.env_step`), which resets finished episodes."""
-    from dimreturn.train import RunnerState
+    collection step (:meth:`~dimreturn.rl.train.Train.env_step`), which resets finished episodes."""
+    from dimreturn.rl.train import RunnerState
 
     env, agent = train.env, train.agent
 
@@ -110,7 +110,7 @@ def on_policy_identity(config: Config, horizons: Sequence[int] = (1, 3, 10, 30),
     import contextlib
     import io
 
-    from dimreturn.train import Train
+    from dimreturn.rl.train import Train
 
     if config.discrete:
         raise ValueError("the appendix-A check uses a continuous agent (SAC or DDPG)")

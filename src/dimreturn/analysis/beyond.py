@@ -23,7 +23,7 @@ scored 0, stratified bootstrap seeded by :func:`~dimreturn.analysis.aggregate.in
   measured run time per seed-transition, ``run_s / (seeds * total_steps)`` from each record's
   provenance (compile time apart: :func:`dimreturn.analysis.tidy.timing_records`), and, where
   the timing table has a ``flops_per_update`` column, against the FLOPs of one update counted on
-  its jaxpr from the run's config (:mod:`dimreturn.flops`: XLA's own count takes each loop body
+  its jaxpr from the run's config (:mod:`dimreturn.campaign.flops`: XLA's own count takes each loop body
   once, so a rollout of H simulator steps would count as one).
 - **Where it stops** (:func:`saturating_horizon`): per env and method, the smallest H that the
   best H does not beat (the 95 % interval of the difference of their end-of-training scores
@@ -236,7 +236,7 @@ def cost_table(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[str]
     end-of-training score with its interval) next to its cost, the
     mean over the same envs of :func:`seconds_per_transition` and, where ``timing`` has them, of
     ``flops_per_update`` and ``model_flops_per_update`` (the dynamics model's part of it:
-    :func:`dimreturn.flops.with_flops`). Runs are matched to ``timing`` rows by record ``key``;
+    :func:`dimreturn.campaign.flops.with_flops`). Runs are matched to ``timing`` rows by record ``key``;
     an env whose run has no timing row is left out of the cost mean (``n_timed`` counts the
     others).
 

@@ -562,7 +562,7 @@ def probe_targets(variance: pd.DataFrame, bias: pd.DataFrame, *, envs: Sequence[
                        on=["key", "seed", "step", "horizon", "method"], how="outer") if len(variance) else variance
     title = title if title is not None else "CE targets at the checkpoints of plain SAC runs (probes)"
     if t.empty:
-        return unavailable("no run of this build measured the probes (dimreturn.probes)", title)
+        return unavailable("no run of this build measured the probes (dimreturn.rl.probes)", title)
     t = t.assign(model=t["model"].where(t["horizon"] > 0, None))
     env_list = _order_envs(t["env"].unique() if envs is None else [e for e in envs if e in set(t["env"])])
     rows = [("target_var", "target variance\n(over particles)", True), ("target_bias", "target bias\n(target − MC)", False)]
@@ -827,7 +827,7 @@ def cost_of_return(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[
                    across: str = "mean", title: str | None = None) -> matplotlib.figure.Figure:
     """At what cost (not in the paper): per cost axis (a panel; default
     :func:`dimreturn.analysis.beyond.available_costs`: the measured run time per
-    seed-transition, and the FLOPs of one update (:mod:`dimreturn.flops`) where ``timing`` has
+    seed-transition, and the FLOPs of one update (:mod:`dimreturn.campaign.flops`) where ``timing`` has
     a ``flops_per_update`` column), each (method, H)'s end-of-training score (as
     ``final_performance``'s ``score``, with its ``confidence`` interval) against its cost
     (:func:`dimreturn.analysis.beyond.cost_table`) on a log axis. One line per method through its

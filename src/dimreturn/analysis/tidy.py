@@ -5,7 +5,7 @@
   (checkpoint, H), the input of :func:`dimreturn.analysis.figures.target_distribution`.
 - :func:`timing_records`: one row per stored run with its measured compile and run time and the
   device it ran on, the input of :func:`dimreturn.analysis.tables.computation_time_table`, and
-  optionally the FLOPs of one update counted from its config (:mod:`dimreturn.flops`).
+  optionally the FLOPs of one update counted from its config (:mod:`dimreturn.campaign.flops`).
 - :func:`probe_runs`: the Q4/Q5 probe columns of the runs that measured them
   (``probe_actor_grad_std_{model}_h{H}``, ``probe_target_var_...``, ``probe_target_bias_...``)
   in the form of the runs' own table, one pseudo-run per (model, H), so that the figures and
@@ -30,7 +30,7 @@ PROBES = {"actor_grad_std": ("actor_grad_std", "ae"), "target_var": ("target_var
 
 
 def probe_runs(curves: pd.DataFrame, probe: str = "actor_grad_std") -> pd.DataFrame:
-    """The ``probe`` columns of the runs in ``curves`` that measured them (:mod:`dimreturn.probes`),
+    """The ``probe`` columns of the runs in ``curves`` that measured them (:mod:`dimreturn.rl.probes`),
     as a runs table of pseudo-runs: for each (model, H > 0) of the probes, the rows of the probed
     run at its probed checkpoints with ``method`` the expansion agent the probe reproduces
     (``sac-ae-oracle`` for the actor gradient through the oracle, ``sac-ce-ensemble`` for the
@@ -74,7 +74,7 @@ def target_horizons(curves: pd.DataFrame) -> list[int]:
 def target_table(curves: pd.DataFrame, seed: int | None = None) -> pd.DataFrame:
     """fig:sac_h_target_wasserstein's long table from a target-analysis run's curves.
 
-    ``curves``: :meth:`~dimreturn.store.Store.load_grid` rows of runs with a target analysis
+    ``curves``: :meth:`~dimreturn.campaign.store.Store.load_grid` rows of runs with a target analysis
     (one run per env). The paper analyses *one* training run, so one seed is kept: ``seed``, or
     the lowest seed id logged in each env. Rows whose Q3 columns are all NaN (an interval
     without the analysis) are dropped.
@@ -116,12 +116,12 @@ def device_label(provenance: Mapping[str, Any]) -> str:
 
 
 def timing_records(store, configs: Iterable[Config], flops: bool = False) -> pd.DataFrame:
-    """One row per config stored in ``store`` (a :class:`~dimreturn.store.Store`): env, method,
+    """One row per config stored in ``store`` (a :class:`~dimreturn.campaign.store.Store`): env, method,
     horizon, particles, gamma, seeds, total_steps (collected transitions per seed), compile_s,
     run_s, device (:func:`device_label`), host, key. Configs without a valid record are left
     out. ``flops``: also ``flops_per_update`` and ``model_flops_per_update``, the FLOPs of one
     update of each row's config and the dynamics model's part of them, counted from the config
-    (:func:`dimreturn.flops.with_flops`; the records do not store them)."""
+    (:func:`dimreturn.campaign.flops.with_flops`; the records do not store them)."""
     configs = list(configs)
     rows = []
     for config in configs:
@@ -135,7 +135,7 @@ def timing_records(store, configs: Iterable[Config], flops: bool = False) -> pd.
     out = pd.DataFrame(rows, columns=["env", "method", "horizon", "particles", "gamma", "seeds", "total_steps",
                                       "compile_s", "run_s", "device", "host", "key"])
     if flops:
-        from dimreturn import flops as flop_count
+        from dimreturn.campaign import flops as flop_count
 
         out = flop_count.with_flops(out, configs)
     return out

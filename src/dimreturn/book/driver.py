@@ -50,7 +50,7 @@ from dimreturn.config import Config
 
 def grid_configs(budget: str, chapters: Iterable[Chapter] = CHAPTERS) -> dict[str, list[Config]]:
     """The configs of each grid ``chapters`` use at ``budget``, grids in the order pages first run them."""
-    from dimreturn.grids import get_grid
+    from dimreturn.campaign.grids import get_grid
 
     return {name: get_grid(name).configs(budget) for name in dict.fromkeys(g for c in chapters for g in c.grids)}
 
@@ -60,16 +60,16 @@ def outlook(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, 
     """What the book's grids need, printed before anything trains (all that ``--dry-run`` prints).
 
     Per grid of ``chapters``: its runs, how many are stored, what the missing ones take at
-    ``jobs`` (:meth:`dimreturn.plan.Plan.summary`). Then the book's distinct runs (grids share
+    ``jobs`` (:meth:`dimreturn.campaign.plan.Plan.summary`). Then the book's distinct runs (grids share
     records: each is counted once), planned in one pool as ``--train-only`` runs them -- with
     ``deadline`` (a ``time.time()``), what fits it -- and, without one, what the notebooks take
     training grid by grid, each run by the first page that needs it. The runs without an
     estimate and those left out for the deadline are named. ``estimate``: the cost table
-    (default :func:`dimreturn.costs.estimate`). ``read_only`` (``--dry-run``): an invalid record
-    is reported and counted missing but not moved aside (:class:`~dimreturn.store.Store`)."""
-    from dimreturn.costs import default_estimate
-    from dimreturn.plan import hours, plan_deadline
-    from dimreturn.store import Store
+    (default :func:`dimreturn.campaign.costs.estimate`). ``read_only`` (``--dry-run``): an invalid record
+    is reported and counted missing but not moved aside (:class:`~dimreturn.campaign.store.Store`)."""
+    from dimreturn.campaign.costs import default_estimate
+    from dimreturn.campaign.plan import hours, plan_deadline
+    from dimreturn.campaign.store import Store
     from dimreturn.config import describe
 
     store, estimate = Store(results, read_only=read_only), estimate or default_estimate
@@ -102,10 +102,10 @@ def outlook(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, 
 def train_only(budget: str, results: Path, chapters: Iterable[Chapter] = CHAPTERS, **options):
     """Train every run the ``chapters`` lack in one pool (``--train-only``): with ``jobs=2`` both
     slots stay busy across grids, where the notebooks sweep grid by grid. ``options``: those of
-    :func:`dimreturn.sweep.run_configs` (``deadline``, ``jobs``, ``executor``, ``estimate``,
+    :func:`dimreturn.campaign.sweep.run_configs` (``deadline``, ``jobs``, ``executor``, ``estimate``,
     ``run_fn``, which runs as a page runs it: :class:`~dimreturn.book.page.QuietRun`). Prints
     and returns the summary."""
-    from dimreturn.sweep import run_configs
+    from dimreturn.campaign.sweep import run_configs
 
     configs = {c.key: c for configs in grid_configs(budget, chapters).values() for c in configs}
     options["run_fn"] = QuietRun(options.get("run_fn"))
@@ -184,7 +184,7 @@ KERNEL_STOP_GRACE_S = 10.0
 @contextlib.contextmanager
 def _interrupts_stop(kernels: list) -> Iterator[None]:
     """Within: SIGINT and SIGTERM stop the ``kernels`` (``psutil.Process``) and everything they
-    started, then raise :class:`~dimreturn.processes.Interrupted`, which leaves only once all of it
+    started, then raise :class:`~dimreturn.campaign.processes.Interrupted`, which leaves only once all of it
     has exited: no sweep worker outlives the build to store a record nobody waits for.
 
     jupyter_client starts each kernel in a session of its own, so a kernel's process group holds
@@ -194,7 +194,7 @@ def _interrupts_stop(kernels: list) -> Iterator[None]:
     :data:`KERNEL_STOP_GRACE_S` gets SIGKILL, as do descendants that left the group."""
     import psutil
 
-    from dimreturn.processes import signals_raise
+    from dimreturn.campaign.processes import signals_raise
 
     stopping: list[psutil.Process] = []
 
@@ -367,7 +367,7 @@ def make_book(budget: str, results: Path, chapters: Sequence[Chapter] = CHAPTERS
     interrupted by SIGINT (Ctrl-C), 143 by SIGTERM -- each after stopping the kernel and the
     runs it had started (:func:`_interrupts_stop`), with one line on stderr. ``preamble``: lines
     printed below the header (the device and the cost, :func:`dimreturn.cli.device_and_cost`)."""
-    from dimreturn.processes import signals_raise
+    from dimreturn.campaign.processes import signals_raise
 
     if mode not in MODES:
         raise ValueError(f"mode {mode!r} is not allowed; allowed: {', '.join(MODES)}")

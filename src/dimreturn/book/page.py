@@ -22,7 +22,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 from dimreturn.book.chapters import CHAPTER_BY_NAME, figures_dir, log_dir, resolve, root
 from dimreturn.book.tables import budget_summary
 from dimreturn.config import BUDGET_NAMES, Config
-from dimreturn.grids import within
+from dimreturn.campaign.grids import within
 
 
 @contextlib.contextmanager
@@ -33,7 +33,7 @@ def quiet_stdout() -> Iterator[None]:
 
 
 class QuietRun:
-    """A sweep ``run_fn``: the trainer (default :func:`dimreturn.sweep.train_run`) under
+    """A sweep ``run_fn``: the trainer (default :func:`dimreturn.campaign.sweep.train_run`) under
     :func:`quiet_stdout`, so that a run trained in a page's kernel prints nothing on the page.
     Picklable for the subprocess and cluster executors."""
 
@@ -41,7 +41,7 @@ class QuietRun:
         self.run_fn = run_fn
 
     def __call__(self, config: Config, progress: bool = True):
-        from dimreturn.sweep import train_run
+        from dimreturn.campaign.sweep import train_run
 
         with quiet_stdout():
             return (self.run_fn or train_run)(config, progress=progress)
@@ -84,7 +84,7 @@ class Page:
                  executor: str = "local", jobs: int = 1, figures: str | os.PathLike | None = None,
                  envs: Sequence[str] | None = None, horizons: Sequence[int] | None = None,
                  seeds: int | None = None, run_fn=None):
-        from dimreturn.store import Store
+        from dimreturn.campaign.store import Store
 
         if budget not in BUDGET_NAMES:
             raise ValueError(f"budget = {budget!r} is not allowed; allowed: {', '.join(BUDGET_NAMES)}")
@@ -93,7 +93,7 @@ class Page:
         self.results = resolve(results)
         self.store = Store(self.results)
         self.executor, self.jobs = executor, int(jobs)
-        self.run_fn = run_fn  # the trainer (tests pass a fake); default dimreturn.train.run
+        self.run_fn = run_fn  # the trainer (tests pass a fake); default dimreturn.rl.train.run
         self.figures = resolve(figures) if figures else figures_dir(budget)
         self.overrides = dict(envs=envs, horizons=horizons, seeds=seeds)
         self.configs: dict[str, Config] = {}  # every config whose record this page reads
@@ -117,8 +117,8 @@ class Page:
         ``horizons`` and ``seeds`` parameters always apply. A failed run raises
         :class:`RunsFailed` with the sweep's summary (tracebacks are in the store's
         ``failures/``)."""
-        from dimreturn.grids import get_grid
-        from dimreturn.sweep import sweep
+        from dimreturn.campaign.grids import get_grid
+        from dimreturn.campaign.sweep import sweep
 
         grid = get_grid(grid_name)
         chosen = {**self.overrides_for(grid), **overrides}
@@ -173,7 +173,7 @@ class Page:
 
     def config(self, grid_name: str) -> Config:
         """The first config of a grid at the page's budget (for budget-derived settings)."""
-        from dimreturn.grids import get_grid
+        from dimreturn.campaign.grids import get_grid
 
         grid = get_grid(grid_name)
         return grid.resolve(self.budget, **self.overrides_for(grid)).configs[0]
@@ -183,7 +183,7 @@ class Page:
         """Markdown at the top of a page (a cell's last expression): the budget, the provenance of
         its numbers (from the records it read, or -- ``live`` -- from this execution for numbers
         computed on the page), and what the budget drops."""
-        from dimreturn import provenance
+        from dimreturn.campaign import provenance
 
         paragraphs = [f"**Budget: `{self.budget}`** — {budget_summary(self.budget)}."]
         if self.configs:

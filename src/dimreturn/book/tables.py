@@ -1,6 +1,6 @@
 """The budget tables of the *Budgets* page: what each budget is, what a run costs at it, and
 what it leaves out of the paper's grids, all computed from :mod:`dimreturn.config`,
-:mod:`dimreturn.grids` and the cost table (:mod:`dimreturn.costs`), never typed."""
+:mod:`dimreturn.campaign.grids` and the cost table (:mod:`dimreturn.campaign.costs`), never typed."""
 
 from __future__ import annotations
 
@@ -74,14 +74,14 @@ def steps_table():
 
 def grid_table(budget: str, results: str | os.PathLike | None = None):
     """Per named grid at ``budget``: the figures it feeds, its runs, envs and horizons, and what
-    they cost on the machine of the cost table (:mod:`dimreturn.costs`): the estimated job-hours
+    they cost on the machine of the cost table (:mod:`dimreturn.campaign.costs`): the estimated job-hours
     of all its runs and, with ``results``, how many are stored and the hours they took (compile
     and run, from their provenance). The last row counts each run once (grids share records)."""
     import pandas as pd
 
-    from dimreturn import costs
-    from dimreturn.grids import GRIDS
-    from dimreturn.store import Store
+    from dimreturn.campaign import costs
+    from dimreturn.campaign.grids import GRIDS
+    from dimreturn.campaign.store import Store
 
     store = Store(resolve(results)) if results is not None else None
 
@@ -111,15 +111,15 @@ def grid_table(budget: str, results: str | os.PathLike | None = None):
 
 def cut_table(budget: str):
     """What the paper's findings ask of ``budget`` that it leaves out to fit its hours
-    (:func:`dimreturn.grids.cut_cells`), per grid: the cells and their estimated job-hours on the
+    (:func:`dimreturn.campaign.grids.cut_cells`), per grid: the cells and their estimated job-hours on the
     machine of the cost table. Empty at budgets without a cut."""
     import pandas as pd
 
-    from dimreturn import costs
-    from dimreturn.grids import cut_cells
+    from dimreturn.campaign import costs
+    from dimreturn.campaign.grids import cut_cells
     from dimreturn.config import describe
 
-    from dimreturn.grids import campaign_configs
+    from dimreturn.campaign.grids import campaign_configs
 
     pending = {c.key for c in campaign_configs(budget)}  # listed apart: campaign_table
     cut = {name: [c for c in configs if c.key not in pending] for name, configs in cut_cells(budget).items()}
@@ -141,16 +141,16 @@ def cut_table(budget: str):
 
 
 def campaign_table(budget: str, results):
-    """The campaign's runs (:func:`dimreturn.grids.campaign_configs`: the cells the quick grids take
+    """The campaign's runs (:func:`dimreturn.campaign.grids.campaign_configs`: the cells the quick grids take
     in once their records are committed), in its order of priority: each with its estimated
     job-hours on the machine of the cost table and whether ``results`` holds it, and the running
     total. Empty at budgets without a campaign."""
     import pandas as pd
 
-    from dimreturn import costs
+    from dimreturn.campaign import costs
     from dimreturn.config import describe
-    from dimreturn.grids import campaign_configs
-    from dimreturn.store import Store
+    from dimreturn.campaign.grids import campaign_configs
+    from dimreturn.campaign.store import Store
 
     store, rows, total = Store(results, read_only=True), [], 0.0
     for c in campaign_configs(budget):

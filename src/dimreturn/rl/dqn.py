@@ -23,8 +23,8 @@ MinAtar reference DQN of Young & Tian (2019); where the paper is silent we say w
   ``Q'``) under its own value estimate, constant between target copies except for the
   simulator's randomness; ``H = 0`` is the DQN target ``r + gamma max_a Q'(s', a)`` exactly.
 
-Every target is :func:`dimreturn.estimators.expansion_target` (with ``max_a Q'`` as the
-bootstrap) or :func:`dimreturn.estimators.retrace_target` through :func:`greedy_retrace_target`
+Every target is :func:`dimreturn.rl.estimators.expansion_target` (with ``max_a Q'`` as the
+bootstrap) or :func:`dimreturn.rl.estimators.retrace_target` through :func:`greedy_retrace_target`
 below (pure functions of small arrays, tested by hand).
 """
 
@@ -38,12 +38,12 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from dimreturn import estimators, replay as rb
+from dimreturn.rl import estimators, replay as rb
 from dimreturn.config import Config, DQNHyper
 from dimreturn.envs.base import Env, tree_where
-from dimreturn.models import DynamicsModel, rollout
-from dimreturn.networks import Normalizer
-from dimreturn.train_utils import grad_stats
+from dimreturn.rl.models import DynamicsModel, rollout
+from dimreturn.rl.networks import Normalizer
+from dimreturn.rl.train_utils import grad_stats
 
 HUBER_DELTA = 1.0
 OPTIMIZERS = ("adam", "rmsprop")
@@ -158,7 +158,7 @@ class DQNState:
 
 class DQNAgent:
     """DQN with ``config.expansion`` in ``none`` (H = 0), ``critic`` (oracle) or ``retrace``: an
-    :class:`~dimreturn.contracts.Agent`; its constructor is an :data:`~dimreturn.contracts.AgentFactory`."""
+    :class:`~dimreturn.rl.contracts.Agent`; its constructor is an :data:`~dimreturn.rl.contracts.AgentFactory`."""
 
     draws_model_keys = False
 
@@ -227,14 +227,14 @@ class DQNAgent:
         return policy
 
     def policy(self, state: DQNState, norm: Normalizer):
-        """Greedy in the online network (:meth:`dimreturn.contracts.Agent.policy`; observations
+        """Greedy in the online network (:meth:`dimreturn.rl.contracts.Agent.policy`; observations
         unnormalised, as everywhere in DQN)."""
         del norm
         return self.greedy_policy(state.online)
 
     def target_policy(self, state: DQNState, norm: Normalizer):
         """Greedy in the target network, which every target follows
-        (:meth:`dimreturn.contracts.Agent.target_policy`)."""
+        (:meth:`dimreturn.rl.contracts.Agent.target_policy`)."""
         del norm
         return self.greedy_policy(state.target)
 
@@ -253,7 +253,7 @@ class DQNAgent:
                       ) -> tuple[jax.Array, jax.Array]:
         """Stop-gradient targets ``[B]`` of the replayed ``(s_0, a_0)`` (windows ``[B, H+1]`` for
         Retrace) from the target network ``state.target``, and their particle variance: zero, one
-        rollout per target (:meth:`dimreturn.contracts.Agent.critic_target`). ``model``, ``norm``:
+        rollout per target (:meth:`dimreturn.rl.contracts.Agent.critic_target`). ``model``, ``norm``:
         unused (the oracle has no parameters; observations are fed as they are)."""
         del model, norm
         target = state.target

@@ -1,7 +1,7 @@
 """Checkpoints of a training run, so that a killed run resumes where it stood.
 
-A run (:meth:`dimreturn.train.Train.execute`) saves its whole state at a log-interval boundary,
-at least every ``every_s`` seconds of compute: the :class:`~dimreturn.train.RunnerState` of all
+A run (:meth:`dimreturn.rl.train.Train.execute`) saves its whole state at a log-interval boundary,
+at least every ``every_s`` seconds of compute: the :class:`~dimreturn.rl.train.RunnerState` of all
 seeds (agent and optimiser, replay, normaliser, env state, PRNG keys, step, divergence fields),
 the metrics of the intervals so far and its timings. Rerunning the same config with the same
 code resumes from there, and since the state is restored bit for bit and the program is the same,
@@ -29,7 +29,7 @@ Written atomically: into a temporary sibling file, fsynced, then renamed over th
 so a kill during the write leaves the previous checkpoint whole. A checkpoint belongs to one
 config and one code (:func:`fingerprint`: the config key, the seed offset, a hash of this
 package's sources, the jax and jaxlib versions); any other one is removed with a warning and
-the run starts afresh. :func:`dimreturn.sweep.run_and_store` removes a run's checkpoint once
+the run starts afresh. :func:`dimreturn.campaign.sweep.run_and_store` removes a run's checkpoint once
 its record is stored. Two processes running the same config at once (two sweeps into two
 stores) would share its checkpoint: each file is whole and the last rename wins, but the first
 to store its record removes the checkpoint under the other.
@@ -99,7 +99,7 @@ NOT_TRAINING = ("analysis", "book")
 def source_digest() -> str:
     """sha256 over the package's ``.py`` files that training runs (relative path and contents, in
     path order; :data:`NOT_TRAINING` left out)."""
-    package = Path(__file__).resolve().parent
+    package = Path(__file__).resolve().parents[1]  # the package, not only this floor
     digest = hashlib.sha256()
     for path in sorted(package.rglob("*.py")):
         if path.relative_to(package).parts[0] in NOT_TRAINING:
@@ -154,7 +154,7 @@ class Saved:
 
 
 def _is_replay(x: Any) -> bool:
-    from dimreturn import replay as rb
+    from dimreturn.rl import replay as rb
 
     return isinstance(x, rb.Replay)
 

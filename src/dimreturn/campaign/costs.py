@@ -24,7 +24,7 @@ estimates any config from them:
   probe. Particles are part of the family: they are vmapped too, so their cost is not
   proportional to their number.
 
-``python -m dimreturn.costs measure --budget quick`` probes what the table lacks (each family's
+``python -m dimreturn.campaign.costs measure --budget quick`` probes what the table lacks (each family's
 largest horizon, each plain agent); ``report`` writes ``costs.md``: the
 probes, the estimate of every config of the budget, and the estimates checked against the whole
 runs of a results store (their recorded compile and run seconds), with the error.
@@ -165,7 +165,7 @@ def device_label(platform: str, kind: str) -> str:
 def _machine() -> dict:
     import jax
 
-    from dimreturn import provenance
+    from dimreturn.campaign import provenance
 
     git = provenance.git_state()
     first = jax.devices()[0]
@@ -182,8 +182,8 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
     segments that ended with them (:attr:`Probe.probes_s`)."""
     import jax
 
-    from dimreturn.contracts import schedule
-    from dimreturn.train import Train
+    from dimreturn.rl.contracts import schedule
+    from dimreturn.rl.train import Train
 
     machine = _machine()
     real = schedule(config)
@@ -205,7 +205,7 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
             lambda s: train.probes.measure(train.agent, s.probe, s.agent, s.norm, s.replay)[1]))
         jax.block_until_ready(probe_alone(rs))
     segments_, evals, probed = [], [], []
-    due = []  # per segment: whether it ended with the probes (dimreturn.probes.probed)
+    due = []  # per segment: whether it ended with the probes (dimreturn.rl.probes.probed)
     for i in range(1, segments + 1):
         with _Clock() as segment:
             rs, metrics = advance(rs)
@@ -215,7 +215,7 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
         segments_.append(segment)
         evals.append(evaluated)
         if probe_alone is not None:
-            from dimreturn.probes import probed as probed_at
+            from dimreturn.rl.probes import probed as probed_at
 
             with _Clock() as clock:
                 jax.block_until_ready(probe_alone(rs))
@@ -312,8 +312,8 @@ def _seed_scale(config: Config, probe_config: Config) -> float:
 
 
 def _run_s(config: Config, probe: Probe, step_s_at_probe_seeds: float) -> float:
-    from dimreturn.probes import probed as probed_at
-    from dimreturn.train import schedule
+    from dimreturn.rl.probes import probed as probed_at
+    from dimreturn.rl.train import schedule
 
     sch = schedule(config)
     scale = _seed_scale(config, probe.cfg)
@@ -349,7 +349,7 @@ def estimate(config: Config, table: CostTable | None = None) -> Estimate | None:
 # ----- which configs to probe ----------------------------------------------------------------------
 def budget_configs(budget: str) -> list[Config]:
     """Every distinct config of every grid at ``budget``."""
-    from dimreturn.grids import GRIDS
+    from dimreturn.campaign.grids import GRIDS
 
     return list({c.key: c for g in GRIDS.values() for c in g.configs(budget)}.values())
 
@@ -373,9 +373,9 @@ def probe_set(configs: Sequence[Config]) -> list[Config]:
 
 def default_estimate(config: Config, table: CostTable | None = None) -> Estimate | None:
     """:func:`estimate` with the committed cost table (or ``table``),
-    less the part of the run its checkpoint already holds (:func:`dimreturn.checkpoint.progress`:
+    less the part of the run its checkpoint already holds (:func:`dimreturn.rl.checkpoint.progress`:
     a resumed run trains only its remaining intervals; its compile is counted whole)."""
-    from dimreturn import checkpoint
+    from dimreturn.rl import checkpoint
 
     whole = estimate(config, table)
     done = checkpoint.progress(config) if whole is not None else 0.0
@@ -409,12 +409,12 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
 
     from tqdm.auto import tqdm
 
-    from dimreturn.processes import signals_raise, spawned
+    from dimreturn.campaign.processes import signals_raise, spawned
 
     table = CostTable.load(table_path)
     have = set(table._by_kind())
     if configs is None:
-        from dimreturn.grids import campaign_configs
+        from dimreturn.campaign.grids import campaign_configs
 
         wanted = probe_set(budget_configs(budget) + campaign_configs(budget))  # the book's runs, the campaign's
     else:
@@ -442,7 +442,7 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
 
 def stored_runs(results: str | os.PathLike, budget: str) -> list[tuple[Config, float, float]]:
     """``(config, compile_s, run_s)`` of every valid record of ``budget`` in a results store."""
-    from dimreturn.store import Store
+    from dimreturn.campaign.store import Store
 
     store = Store(results)
     runs = []
@@ -464,8 +464,8 @@ def _load_before(record: Path) -> str:
 
 def plan_hours(configs: Sequence[Config], table: CostTable, jobs: int) -> tuple[float, float, list[Config]]:
     """(job-hours, wall hours on ``jobs`` slots longest first, configs without an estimate): the
-    sweep's own schedule (:func:`dimreturn.plan.plan_deadline`) with this table's estimates."""
-    from dimreturn.plan import plan_deadline
+    sweep's own schedule (:func:`dimreturn.campaign.plan.plan_deadline`) with this table's estimates."""
+    from dimreturn.campaign.plan import plan_deadline
 
     plan = plan_deadline(list(configs), table.estimate, jobs)
     return plan.job_s / 3600, plan.wall_s / 3600, list(plan.unknown)
@@ -477,8 +477,8 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
     machines = sorted({f"{p.machine.get('cpu')} ({p.machine.get('cores')} cores)" for p in probes})
     codes = sorted({str(p.machine.get("code"))[:7] for p in probes})
     lines = [f"Probes timed on {', '.join(machines)}; code {', '.join(codes)}; "
-             f"`python -m dimreturn.costs measure --budget {budget}` adds what is missing, "
-             f"`python -m dimreturn.costs report --budget {budget} --results results` writes this page.", "",
+             f"`python -m dimreturn.campaign.costs measure --budget {budget}` adds what is missing, "
+             f"`python -m dimreturn.campaign.costs report --budget {budget} --results results` writes this page.", "",
              "CPU seconds of the probe's process (all its threads): what each piece costs a job with a core "
              "to itself; in brackets the wall-clock seconds, longer where the machine was shared (the load "
              "average before each probe is in costs.json).", "",
@@ -505,7 +505,7 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
         rows = table.check(stored_runs(results, budget))
         if rows:
             errors = [abs(r["error"]) for r in rows]
-            from dimreturn.store import Store
+            from dimreturn.campaign.store import Store
 
             store = Store(results)
             lines += ["", f"Estimates against {len(rows)} whole runs of `{results}` (compile + run, wall-clock): "
@@ -521,7 +521,7 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dimreturn.costs", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m dimreturn.campaign.costs", description=__doc__.splitlines()[0])
     parser.add_argument("mode", choices=("measure", "report"))
     parser.add_argument("--budget", choices=BUDGET_NAMES, default="quick")
     parser.add_argument("--table", default=None, help="cost table (default: the package's measured/costs.json)")
@@ -543,7 +543,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             measure_missing(args.budget, path, args.jobs, args.limit, steps=args.steps)
         except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (processes.Interrupted): the probes are stopped
-            print("dimreturn.costs: interrupted; the probes that finished are in the table", file=sys.stderr)
+            print("dimreturn.campaign.costs: interrupted; the probes that finished are in the table", file=sys.stderr)
             return getattr(interrupt, "status", 130)
         return 0
     text = report(args.budget, CostTable.load(path), args.results)

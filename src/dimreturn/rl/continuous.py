@@ -5,7 +5,7 @@ term): SAC has a tanh-Gaussian policy, a learned temperature (target entropy
 ``-0.5 |A|``) and is evaluated with its stochastic policy; DDPG has a deterministic policy,
 ``alpha = 0``, exploration noise before the tanh, target networks for both actor and critic,
 and is evaluated with its mean action. Every target and objective is
-:func:`dimreturn.estimators.n_step_return` or :func:`dimreturn.estimators.retrace_target`.
+:func:`dimreturn.rl.estimators.n_step_return` or :func:`dimreturn.rl.estimators.retrace_target`.
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from dimreturn import estimators, replay as rb
+from dimreturn.rl import estimators, replay as rb
 from dimreturn.config import Config
 from dimreturn.envs.base import Env
-from dimreturn.models import DynamicsModel, rollout
-from dimreturn.networks import MLP, GaussianPolicy, Normalizer, TwinQ, tanh_log_prob
-from dimreturn.train_utils import grad_stats, soft_update
+from dimreturn.rl.models import DynamicsModel, rollout
+from dimreturn.rl.networks import MLP, GaussianPolicy, Normalizer, TwinQ, tanh_log_prob
+from dimreturn.rl.train_utils import grad_stats, soft_update
 
 
 @struct.dataclass
@@ -44,9 +44,9 @@ class AgentState:
 
 class ContinuousAgent:
     """SAC (``config.agent == 'sac'``) or DDPG (``'ddpg'``) with the configured expansion: an
-    :class:`~dimreturn.contracts.Agent`.
+    :class:`~dimreturn.rl.contracts.Agent`.
 
-    Its constructor is an :data:`~dimreturn.contracts.AgentFactory`. Public helpers of the
+    Its constructor is an :data:`~dimreturn.rl.contracts.AgentFactory`. Public helpers of the
     targets and objectives (the Q3, probe and appendix-A analyses and the tests use them):
     :meth:`dist`, :meth:`target_action`, :meth:`policy_action`, :meth:`value`,
     :meth:`retrace_target`, :meth:`critic_loss`, :meth:`actor_loss`.
@@ -152,11 +152,11 @@ class ContinuousAgent:
         return jnp.tanh(self.policy_net.apply(params.policy, nobs)), jnp.zeros(nobs.shape[:-1])
 
     def policy(self, state: AgentState, norm: Normalizer):
-        """:meth:`policy_action` as a rollout takes it (:meth:`dimreturn.contracts.Agent.policy`)."""
+        """:meth:`policy_action` as a rollout takes it (:meth:`dimreturn.rl.contracts.Agent.policy`)."""
         return lambda obs, key: self.policy_action(state.params, norm(obs), key)
 
     def target_policy(self, state: AgentState, norm: Normalizer):
-        """:meth:`target_action` as a rollout takes it (:meth:`dimreturn.contracts.Agent.target_policy`)."""
+        """:meth:`target_action` as a rollout takes it (:meth:`dimreturn.rl.contracts.Agent.target_policy`)."""
         return lambda obs, key: self.target_action(state.params, norm(obs), key)
 
     def value(self, params: Params, critic: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
@@ -168,7 +168,7 @@ class ContinuousAgent:
     # ----- critic targets -----------------------------------------------------------------
     def critic_target(self, state: AgentState, model: Any, norm: Normalizer, batch: Any, key: jax.Array):
         """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance
-        (:meth:`dimreturn.contracts.Agent.critic_target`)."""
+        (:meth:`dimreturn.rl.contracts.Agent.critic_target`)."""
         params = state.params
         B = batch["reward"].shape[0]
         if self.expansion == "retrace":

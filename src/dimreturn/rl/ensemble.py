@@ -37,11 +37,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config, EnsembleHyper
 from dimreturn.envs.base import Env
-from dimreturn.contracts import Schedule, schedule as loop_schedule
-from dimreturn.networks import MLP, Normalizer, RunningMoments
+from dimreturn.rl.contracts import Schedule, schedule as loop_schedule
+from dimreturn.rl.networks import MLP, Normalizer, RunningMoments
 
 #: Open-loop horizons of the compounding-error metric (the paper's horizon grid, H > 0).
 COMPOUNDING_HORIZONS = (1, 3, 5, 10, 20, 30)
@@ -126,11 +126,11 @@ class EnsembleParams:
 
 
 class Ensemble:
-    """The learned model behind the :class:`~dimreturn.contracts.DynamicsModel` protocol: its
+    """The learned model behind the :class:`~dimreturn.rl.contracts.DynamicsModel` protocol: its
     rollout step and its lifecycle (init, pretrain, fit, metrics), which the loop calls.
 
-    The constructor is a :data:`~dimreturn.contracts.ModelFactory`. ``schedule``: the loop's
-    (:func:`dimreturn.contracts.schedule` of ``config`` by default; only its warm-up is read).
+    The constructor is a :data:`~dimreturn.rl.contracts.ModelFactory`. ``schedule``: the loop's
+    (:func:`dimreturn.rl.contracts.schedule` of ``config`` by default; only its warm-up is read).
     ``overrides`` replace fields of ``config.ensemble``, e.g. the
     authors' schedule in the benchmark: ``Ensemble(config, env, epochs_per_step=1.0)``.
     """
@@ -379,7 +379,7 @@ def open_loop_error(model: Any, params: Any, env: Env, norm: Normalizer, snapsho
 
     over the starts whose true trajectory has not terminated before step ``H`` (the terminal
     observation itself counts) and that are ``valid``; NaN where none is. A perfect model
-    (the :class:`~dimreturn.models.Oracle`) scores exactly zero.
+    (the :class:`~dimreturn.rl.models.Oracle`) scores exactly zero.
     """
     N, H = actions.shape[:2]
     valid = jnp.ones((N,), bool) if valid is None else valid

@@ -22,11 +22,11 @@ simulator restarted from replayed snapshots; ``ensemble``: the learned model, be
     ``r + gamma V(s')``), ``particles`` particles per replayed pair: their variance, and their
     mean less the mean of ``particles`` Monte Carlo returns (the simulator, ``mc_horizon``
     steps, no bootstrap), each averaged over ``samples`` pairs. The CE target at ``H`` spans
-    ``H + 1`` steps: it is Q3's ``Q^{H+1}`` (:mod:`dimreturn.target_analysis`).
+    ``H + 1`` steps: it is Q3's ``Q^{H+1}`` (:mod:`dimreturn.rl.target_analysis`).
 ``probe_mc_return_mean``, ``probe_mc_return_var``
     The Monte Carlo reference: its mean, and its variance over particles (averaged over pairs).
 ``probe_model_loss``, ``probe_model_nll``, ``probe_model_mse``
-    The fitted ensemble's one-step quality (:meth:`dimreturn.ensemble.Ensemble.one_step_metrics`:
+    The fitted ensemble's one-step quality (:meth:`dimreturn.rl.ensemble.Ensemble.one_step_metrics`:
     its training objective, and held-out NLL and MSE).
 
 The first transition of every target and Monte Carlo return is the simulator's from the
@@ -34,7 +34,7 @@ restored ``s`` (the replayed transition itself on a deterministic simulator), so
 reference start alike; the ensemble takes over at ``s_1``, as in a CE (NN) run.
 
 The ensemble is the MBPO ensemble that a CE (NN) run of the config would train
-(:class:`dimreturn.ensemble.Ensemble`), fitted at every checkpoint: its target statistics
+(:class:`dimreturn.rl.ensemble.Ensemble`), fitted at every checkpoint: its target statistics
 recomputed on the checkpoint's replay, then ``fit_steps`` gradient steps (held-out rows left
 out, as always), from the weights it had at the previous checkpoint. Fitting only at the
 checkpoints leaves the loop's scanned step untouched and costs ``num_evals * fit_steps``
@@ -60,16 +60,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import Config
-from dimreturn.contracts import Schedule
+from dimreturn.rl.contracts import Schedule
 from dimreturn.envs.base import Env
-from dimreturn.estimators import expansion_target
-from dimreturn.factories import make_agent, make_model
-from dimreturn.models import Oracle, rollout
-from dimreturn.networks import RunningMoments
-from dimreturn.target_analysis import first_step, mean_over_samples, monte_carlo
-from dimreturn.train_utils import grad_stats
+from dimreturn.rl.estimators import expansion_target
+from dimreturn.rl.factories import make_agent, make_model
+from dimreturn.rl.models import Oracle, rollout
+from dimreturn.rl.networks import RunningMoments
+from dimreturn.rl.target_analysis import first_step, mean_over_samples, monte_carlo
+from dimreturn.rl.train_utils import grad_stats
 
 #: ``jax.random.fold_in`` tag of the probes' key stream (the issue that asked for them).
 PROBE_STREAM = 32
@@ -147,7 +147,7 @@ class CheckpointProbes:
 
     @staticmethod
     def sample(state: ProbeState, replay: rb.Replay, key: jax.Array, batch: int) -> dict:
-        """``batch`` uniform transitions of the replay (:func:`dimreturn.replay.sample`) with the
+        """``batch`` uniform transitions of the replay (:func:`dimreturn.rl.replay.sample`) with the
         snapshot of their ``s``."""
         rows, envs = rb.window_indices(replay, key, batch, 1)
         return {**rb.take(replay, rows[:, 0], envs), **rb.take(state.snapshots, rows[:, 0], envs)}

@@ -5,10 +5,10 @@
 holds most of its memory (JAX preallocates), which the sweep's worker processes then lack.
 
 :func:`estimator` estimates a config's device-seconds on a device: from the cost probes made on
-that device (:meth:`dimreturn.costs.CostTable.for_device`), and on an accelerator without such a probe from the paper's own A100 timings,
+that device (:meth:`dimreturn.campaign.costs.CostTable.for_device`), and on an accelerator without such a probe from the paper's own A100 timings,
 ``tab:computation_times`` (:data:`PAPER_TABLE`, the table's LaTeX rows as the paper has them),
 scaled by the work of the run: FLOPs of one update (the package's ``measured/flops.json``,
-:mod:`dimreturn.flops`) x updates x seeds, over the same for the table's cell
+:mod:`dimreturn.campaign.flops`) x updates x seeds, over the same for the table's cell
 (:func:`paper_estimate`). :func:`cost_line` sums the missing runs of a budget in words, each
 estimate labelled by its source; :func:`refusal` is the one line with which the book and the
 sweep refuse to start the paper budget on a CPU without ``--yes``.
@@ -47,8 +47,8 @@ class Device:
 
     @property
     def label(self) -> str:
-        """What a cost probe records of its device (:func:`dimreturn.costs.device_label`)."""
-        from dimreturn.costs import device_label
+        """What a cost probe records of its device (:func:`dimreturn.campaign.costs.device_label`)."""
+        from dimreturn.campaign.costs import device_label
 
         return device_label(self.platform, self.kind)
 
@@ -153,7 +153,7 @@ def _flop_count(config: Config) -> float | None:
     must be quick), or None."""
     global _FLOPS
     if _FLOPS is None:
-        from dimreturn.flops import FlopTable
+        from dimreturn.campaign.flops import FlopTable
 
         _FLOPS = FlopTable.load()
     count = _FLOPS.counts.get(config.key)
@@ -189,7 +189,7 @@ def paper_estimate(config: Config):
     as it is where ``config`` is that run, else scaled by :func:`_work` (FLOPs of one update x
     updates x seeds) of ``config`` over the cell's; None where a FLOP count is missing. Source
     ``paper`` or ``paper x FLOPs``; the time is all run (the table does not split off compiling)."""
-    from dimreturn.costs import Estimate
+    from dimreturn.campaign.costs import Estimate
 
     cell = paper_cell(config)
     seconds = _PAPER_TIMES[(cell.env, cell.expansion, cell.horizon)]
@@ -203,12 +203,12 @@ def paper_estimate(config: Config):
 
 # ----- estimates on a device ----------------------------------------------------------------------
 def estimator(device: Device, table=None) -> Callable:
-    """An :data:`~dimreturn.plan.Estimator` for runs on ``device``: the probes of ``table``
+    """An :data:`~dimreturn.campaign.plan.Estimator` for runs on ``device``: the probes of ``table``
     (default: the committed ``costs.json``, or ``$DIMRETURN_COSTS``) made on that device, less what a
-    run's checkpoint holds (:func:`dimreturn.costs.default_estimate`); on an accelerator, where
+    run's checkpoint holds (:func:`dimreturn.campaign.costs.default_estimate`); on an accelerator, where
     they give none, :func:`paper_estimate`. On a CPU the paper's A100 times are no estimate of a
     run's time, so the planner does not use them there."""
-    from dimreturn.costs import CostTable, default_estimate
+    from dimreturn.campaign.costs import CostTable, default_estimate
 
     probes = (table or CostTable.load()).for_device(device.label)
 
@@ -224,7 +224,7 @@ def estimator(device: Device, table=None) -> Callable:
 def cost_line(device: Device, missing: Sequence[Config], estimate: Callable | None = None) -> str:
     """The missing runs' device-hours on ``device`` in one line, by source: measured (this device's
     probes, or a line through them), from the paper's A100 table, or that table scaled by FLOPs.
-    ``estimate``: an :data:`~dimreturn.plan.Estimator` (default :func:`estimator`); the paper's
+    ``estimate``: an :data:`~dimreturn.campaign.plan.Estimator` (default :func:`estimator`); the paper's
     table fills in where it has none."""
     estimate = estimate or estimator(device)
     by_source: dict[str, float] = {}

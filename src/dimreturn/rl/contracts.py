@@ -1,20 +1,20 @@
 """What the training loop asks of an agent and of a dynamics model, and the loop's schedule.
 
-:class:`~dimreturn.train.Train` holds one :class:`Agent` and one :class:`DynamicsModel` and
+:class:`~dimreturn.rl.train.Train` holds one :class:`Agent` and one :class:`DynamicsModel` and
 calls them only through these protocols. The runner state carries the agent's state and,
 beside it, the model's parameters and optimiser state; the agent's update reads the model's
 parameters (its rollouts), the model's own lifecycle (:meth:`DynamicsModel.pretrain`,
 :meth:`~DynamicsModel.fit`, :meth:`~DynamicsModel.metrics`) updates them. A model that does
 not learn (the oracle, or none) does nothing in its lifecycle.
 
-The replay row is declared once, by :meth:`dimreturn.train.Train.row`: the transition, the
+The replay row is declared once, by :meth:`dimreturn.rl.train.Train.row`: the transition, the
 agent's ``extras`` of the action, and the simulator snapshots that the agent's targets, the
 model's metrics or the Q3 analysis restart the simulator from (:data:`SNAPSHOT_FIELDS`, each
 asked for through ``replay_fields``).
 
 Agents and models are made by one kind of factory: an :data:`AgentFactory` ``(config, env,
 model)`` and a :data:`ModelFactory` ``(config, env, schedule)``. Those that a config names are
-in :mod:`dimreturn.factories`; a :class:`~dimreturn.train.Train` may be given others in its
+in :mod:`dimreturn.rl.factories`; a :class:`~dimreturn.rl.train.Train` may be given others in its
 constructor (a test's toy agent, a benchmark's model variant), and never has its agent or model
 replaced after it is built.
 """
@@ -29,8 +29,8 @@ import jax
 
 from dimreturn.config import Config
 from dimreturn.envs.base import Env
-from dimreturn.networks import Normalizer
-from dimreturn.replay import Replay
+from dimreturn.rl.networks import Normalizer
+from dimreturn.rl.replay import Replay
 
 #: Snapshots a replay row may keep: of ``s`` (``snapshot``) and of ``s'`` (``next_snapshot``).
 SNAPSHOT_FIELDS = ("snapshot", "next_snapshot")
@@ -61,7 +61,7 @@ class DynamicsModel(Protocol):
     """A model of the environment for value expansion: the rollout step and its own training.
 
     Rollouts: :meth:`start` turns a replay entry into a rollout state, :meth:`step` steps it
-    (:func:`dimreturn.models.rollout`). Lifecycle, called by the loop: :meth:`init` once,
+    (:func:`dimreturn.rl.models.rollout`). Lifecycle, called by the loop: :meth:`init` once,
     :meth:`pretrain` after the warm-up, :meth:`fit` after every vectorised env step when
     ``learned``, :meth:`metrics` at the end of every log interval.
     """
@@ -142,7 +142,7 @@ class Agent(Protocol):
 
     def policy(self, state: Any, norm: Normalizer) -> RolloutPolicy:
         """The current policy without exploration noise, as a rollout takes it
-        (``obs, key -> (action, entropy bonus)``; :func:`dimreturn.models.rollout`): SAC a sample
+        (``obs, key -> (action, entropy bonus)``; :func:`dimreturn.rl.models.rollout`): SAC a sample
         of its policy with ``-alpha log pi(a|s)``, DDPG its online mean, DQN the greedy action
         of its online network (bonus zero without an entropy term)."""
 
@@ -153,7 +153,7 @@ class Agent(Protocol):
 
 
 #: ``policy(obs, key) -> (action, entropy bonus -alpha log pi(a|obs))``: a policy as the rollouts
-#: of value expansion (:func:`dimreturn.models.rollout`) and the analyses take it.
+#: of value expansion (:func:`dimreturn.rl.models.rollout`) and the analyses take it.
 RolloutPolicy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
 #: Builds the agent of a run: ``(config, env, model) -> Agent``; ``model`` the run's dynamics

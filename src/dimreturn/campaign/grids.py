@@ -351,7 +351,7 @@ def _grids() -> dict[str, Grid]:
     targets = Grid("target_analysis", "fig:sac_h_target_wasserstein", ("sac",), CONTINUOUS_ENVS,
                    ("ce-oracle",), (0,), scopes={"smoke": _smoke_scope(), "quick": _QUICK["target_analysis"]},
                    target_analysis=True)
-    # Q4 and Q5 at the checkpoints of plain SAC runs (dimreturn.probes): the actor-expansion gradient
+    # Q4 and Q5 at the checkpoints of plain SAC runs (dimreturn.rl.probes): the actor-expansion gradient
     # and the CE target's variance and bias for every H, through the oracle and a learned ensemble.
     # At quick they are sac_main's baselines of the probed envs (the same records); at paper, runs
     # of their own, as the Q3 runs are.

@@ -10,7 +10,7 @@ variance over particles of the targets (``fig:sac_h_target_wasserstein`` rows 2-
 Every H shares one set of rollouts (``Q^H`` for all H are prefixes of one ``max(H)``-step
 trajectory, as ``eq:n_step_q`` reads them); the Monte Carlo particles are independent
 rollouts, so target and reference samples are not coupled. Both are
-:func:`dimreturn.estimators.expansion_target`, as the agents' targets: the simulator's step from
+:func:`dimreturn.rl.estimators.expansion_target`, as the agents' targets: the simulator's step from
 the restored ``s`` with the replayed ``a``, then the policy's steps, then the bootstrap (zero for
 the Monte Carlo return).
 """
@@ -22,10 +22,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from dimreturn import replay as rb
+from dimreturn.rl import replay as rb
 from dimreturn.config import TargetAnalysis
-from dimreturn.estimators import expansion_target
-from dimreturn.models import Oracle, rollout
+from dimreturn.rl.estimators import expansion_target
+from dimreturn.rl.models import Oracle, rollout
 
 
 def wasserstein_1(x: jax.Array, y: jax.Array) -> jax.Array:

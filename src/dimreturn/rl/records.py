@@ -1,7 +1,7 @@
 """What a run produces, in memory: the config, per-seed metric curves, seed fates, timings.
 
 On disk a record is a directory with ``config.json``, ``metrics.parquet`` and
-``provenance.json`` (see :mod:`dimreturn.store`). The metric table is tidy: one row per
+``provenance.json`` (see :mod:`dimreturn.campaign.store`). The metric table is tidy: one row per
 (seed, step), ``step`` counting collected transitions (warm-up included), one column per
 metric (see :data:`METRIC_COLUMNS`). A seed that diverged has no rows past the log interval in
 which it terminated; its fate is in ``seeds``.

@@ -5,7 +5,7 @@ pure functions of one PRNG key per seed, with all seeds ``vmap``-ped into the sa
 ``start`` (init and warm-up) and ``advance`` (one log interval, a ``lax.scan`` over env steps
 and updates). The host sees the carry once per interval (progress bar, early stop when every
 seed diverged), never per step; at some interval boundaries it saves it, so that a killed run
-resumes (:mod:`dimreturn.checkpoint`).
+resumes (:mod:`dimreturn.rl.checkpoint`).
 
 Per interval and seed: ``steps_per_interval`` vectorised env steps, each followed by
 ``num_envs * updates_per_step`` gradient updates (one per collected transition), then an
@@ -26,17 +26,18 @@ import numpy as np
 import pandas as pd
 from flax import struct
 
-from dimreturn import contracts, envs, replay as rb
-from dimreturn.checkpoint import Checkpoint
+from dimreturn.rl import contracts, replay as rb
+from dimreturn import envs
+from dimreturn.rl.checkpoint import Checkpoint
 from dimreturn.config import Config
-from dimreturn.contracts import SNAPSHOT_FIELDS, Agent, AgentFactory, DynamicsModel, ModelFactory, Schedule
-from dimreturn.contracts import schedule  # noqa: F401  (the loop's schedule, also imported from here)
-from dimreturn.factories import make_agent, make_model
+from dimreturn.rl.contracts import SNAPSHOT_FIELDS, Agent, AgentFactory, DynamicsModel, ModelFactory, Schedule
+from dimreturn.rl.contracts import schedule  # noqa: F401  (the loop's schedule, also imported from here)
+from dimreturn.rl.factories import make_agent, make_model
 from dimreturn.envs.base import Env, EnvState, tree_where
-from dimreturn.models import Oracle
-from dimreturn.networks import Normalizer
-from dimreturn.records import CONTINUOUS_METRICS, DIVERGENCE_REASONS, DQN_METRICS, RunResult, SeedFate
-from dimreturn.train_utils import all_finite
+from dimreturn.rl.models import Oracle
+from dimreturn.rl.networks import Normalizer
+from dimreturn.rl.records import CONTINUOUS_METRICS, DIVERGENCE_REASONS, DQN_METRICS, RunResult, SeedFate
+from dimreturn.rl.train_utils import all_finite
 
 #: Name of the vmapped seed axis (``jax.lax.axis_index(SEED_AXIS)`` is the seed's position).
 SEED_AXIS = "seed"
@@ -58,17 +59,17 @@ class RunnerState:
     step: jax.Array  # int32 transitions collected
     reason: jax.Array  # int32, 0 while alive
     terminated_at: jax.Array  # int32 step of the first non-finite update, -1 while alive
-    probe: Any = None  # the probes' state (dimreturn.probes.ProbeState), None without probes
+    probe: Any = None  # the probes' state (dimreturn.rl.probes.ProbeState), None without probes
 
 
 class Train:
     """The compiled training program of one config (all its seeds).
 
     Everything static is given to or built by the constructor and stays as built: ``env``
-    (default the config's), ``schedule`` (default :func:`~dimreturn.contracts.schedule` of the
+    (default the config's), ``schedule`` (default :func:`~dimreturn.rl.contracts.schedule` of the
     config), the model that ``make_model(config, env, schedule)`` builds and the agent that
     ``make_agent(config, env, model)`` builds (defaults: those the config names,
-    :func:`dimreturn.factories.make_model` and :func:`~dimreturn.factories.make_agent`). An
+    :func:`dimreturn.rl.factories.make_model` and :func:`~dimreturn.rl.factories.make_agent`). An
     attribute set after construction raises: the compiled programs, the agent's jitted update
     and the agent's own reference to the model would no longer agree with it.
     """
@@ -87,7 +88,7 @@ class Train:
         self.capacity = max(1, config.max_replay // config.num_envs)
         self.probes = None
         if config.probes is not None:
-            from dimreturn.probes import CheckpointProbes
+            from dimreturn.rl.probes import CheckpointProbes
 
             self.probes = CheckpointProbes(config, self.env, self.schedule)
         self._built = True
@@ -100,10 +101,10 @@ class Train:
     # ----- pieces of one seed ---------------------------------------------------------------
     @property
     def replay_fields(self) -> dict[str, bool]:
-        """The snapshots a replay row keeps (:data:`~dimreturn.contracts.SNAPSHOT_FIELDS`): those
+        """The snapshots a replay row keeps (:data:`~dimreturn.rl.contracts.SNAPSHOT_FIELDS`): those
         that the agent's targets or the model's metrics ask for, and the snapshot of ``s`` that
         the Q3 analysis restarts the simulator from (the probes keep theirs apart:
-        :class:`dimreturn.probes.ProbeState`)."""
+        :class:`dimreturn.rl.probes.ProbeState`)."""
         q3 = self.config.target_analysis is not None
         return {name: bool(self.agent.replay_fields.get(name, False) or self.model.replay_fields.get(name, False)
                            or (q3 and name == "snapshot")) for name in SNAPSHOT_FIELDS}
@@ -194,7 +195,7 @@ class Train:
 
     def _probed_snapshot(self, rs: RunnerState) -> Any:
         """The snapshots of the envs ``[num_envs]`` before a collection step, for the probes
-        (None without): a scan's output, never its carry (see :mod:`dimreturn.probes`)."""
+        (None without): a scan's output, never its carry (see :mod:`dimreturn.rl.probes`)."""
         return None if self.probes is None else jax.vmap(self.env.snapshot)(rs.env_state)
 
     def _record_probed(self, probe: Any, snapshots: Any) -> Any:
@@ -204,7 +205,7 @@ class Train:
     @property
     def _draws_model_keys(self) -> bool:
         """Whether the loop draws keys for the model's pretraining and interval metrics
-        (:attr:`dimreturn.contracts.Agent.draws_model_keys`; always for a learned model)."""
+        (:attr:`dimreturn.rl.contracts.Agent.draws_model_keys`; always for a learned model)."""
         return self.model.learned or self.agent.draws_model_keys
 
     def update(self, rs: RunnerState, key: jax.Array):
@@ -312,7 +313,7 @@ class Train:
             rs = rs.replace(key=key)
             metrics.update(self.model.metrics(rs.model, rs.norm, rs.replay, k))
         if self.config.target_analysis is not None:  # Q3: the target distributions at this checkpoint
-            from dimreturn import target_analysis
+            from dimreturn.rl import target_analysis
 
             key, k = jax.random.split(rs.key)
             rs = rs.replace(key=key)
@@ -332,7 +333,7 @@ class Train:
 
     def advance(self, rs: RunnerState) -> tuple[RunnerState, dict]:
         """One log interval of all seeds; metrics ``{name: [seeds]}``. With probes, the interval
-        ends with them where :func:`dimreturn.probes.probed` says so (NaN columns elsewhere)."""
+        ends with them where :func:`dimreturn.rl.probes.probed` says so (NaN columns elsewhere)."""
         rs, metrics = self.over_seeds(self.interval)(rs)
         if self.probes is not None:
             rs, found = self._checkpoint_probes(rs)
@@ -345,7 +346,7 @@ class Train:
         would hold every seed's memory at once under ``vmap``). The seeds step in lockstep, so
         the interval just ended is seed 0's; the test is outside the seeds' loop, so ``lax.cond``
         skips the probes' computation where they are not due."""
-        from dimreturn.probes import probed
+        from dimreturn.rl.probes import probed
 
         def measure(rs):
             probe, found = jax.lax.map(
@@ -394,7 +395,7 @@ class Train:
         """Compile, run and collect a :class:`RunResult` (compile and run time measured apart).
 
         ``checkpoints``: True or a directory resumes from and saves to the run's checkpoint
-        (:meth:`dimreturn.checkpoint.Checkpoint.of`). Off by default here, unlike :func:`run`:
+        (:meth:`dimreturn.rl.checkpoint.Checkpoint.of`). Off by default here, unlike :func:`run`:
         a ``Train`` may hold an env or model that its config does not name (tests, benchmarks),
         which a checkpoint's fingerprint cannot tell apart, and benchmarks time this.
         """
@@ -417,7 +418,7 @@ class Train:
 
         With a ``checkpoint``, a saved state of this run is resumed instead of calling ``start``
         (its intervals' metrics come first), and the state is saved whenever
-        :meth:`~dimreturn.checkpoint.Checkpoint.due` after an interval: the host sees the state
+        :meth:`~dimreturn.rl.checkpoint.Checkpoint.due` after an interval: the host sees the state
         only then. The record's ``run_s`` is summed over the attempts (a killed attempt's time
         after its last checkpoint is lost with its work), ``compile_s`` is the first attempt's
         (a resumed attempt mostly reads the compilation cache), ``attempts`` counts them.
@@ -486,12 +487,12 @@ def run(config: Config, progress: bool = True, seed_offset: int = 0, checkpoints
         checkpoint_every_s: float | None = None) -> RunResult:
     """Train ``config`` (all its seeds in one program) and return its record.
 
-    Checkpointed by default (:mod:`dimreturn.checkpoint`): a run of this config and code that
+    Checkpointed by default (:mod:`dimreturn.rl.checkpoint`): a run of this config and code that
     was killed resumes from its last checkpoint. The checkpoint stays until it is removed
-    (:func:`dimreturn.checkpoint.remove`; :func:`dimreturn.sweep.run_and_store` does once the
+    (:func:`dimreturn.rl.checkpoint.remove`; :func:`dimreturn.campaign.sweep.run_and_store` does once the
     record is stored), so calling this again resumes from it too. ``checkpoints``: True for the
     default directory, a directory, or False for none; ``checkpoint_every_s``: seconds of
-    compute between checkpoints (default :data:`dimreturn.checkpoint.EVERY_S`; 0: every interval).
+    compute between checkpoints (default :data:`dimreturn.rl.checkpoint.EVERY_S`; 0: every interval).
     """
     return Train(config).run(seed_offset=seed_offset, progress=progress, checkpoints=checkpoints,
                              checkpoint_every_s=checkpoint_every_s)

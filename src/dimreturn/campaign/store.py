@@ -5,9 +5,9 @@
     root/<key>/config.json        the canonical config (Config.to_dict)
     root/<key>/metrics.parquet    tidy curves: seed, step, one column per metric
     root/<key>/provenance.json    key, schema version, budget, timings, attempts (processes
-                                  the run took, see dimreturn.checkpoint), seed fates, code
+                                  the run took, see dimreturn.rl.checkpoint), seed fates, code
                                   version, packages, device, CPU instruction set and XLA
-                                  settings (see dimreturn.provenance), the
+                                  settings (see dimreturn.campaign.provenance), the
                                   load average as the run started (sweep.run_and_store)
     root/<key>/extras.npz         optional: arrays the run returned in RunResult.extras
     root/.tmp/                    records being written
@@ -45,7 +45,7 @@ import pandas as pd
 
 from dimreturn.config import SCHEMA_VERSION, Config
 from dimreturn.files import fsync_dir, write_synced
-from dimreturn.records import RunResult, SeedFate
+from dimreturn.rl.records import RunResult, SeedFate
 
 CONFIG_FILE, METRICS_FILE, PROVENANCE_FILE, EXTRAS_FILE = (
     "config.json", "metrics.parquet", "provenance.json", "extras.npz")
@@ -167,10 +167,10 @@ class Store:
         """All stored curves of a grid at a budget as one tidy table, and the configs missing.
 
         Columns: :data:`ID_COLUMNS`, then ``seed``, ``step`` and the metric columns.
-        ``grid`` is a :class:`~dimreturn.grids.Grid` or its name; ``overrides`` as for
-        :meth:`~dimreturn.grids.Grid.resolve`.
+        ``grid`` is a :class:`~dimreturn.campaign.grids.Grid` or its name; ``overrides`` as for
+        :meth:`~dimreturn.campaign.grids.Grid.resolve`.
         """
-        from dimreturn.grids import get_grid
+        from dimreturn.campaign.grids import get_grid
 
         tables, missing = [], []
         for config in get_grid(grid).resolve(budget, **overrides).configs:
@@ -190,7 +190,7 @@ class Store:
     @contextlib.contextmanager
     def lock(self, config: Config) -> Iterator[None]:
         """An exclusive lock on ``config``'s key in this store, across the processes of this
-        machine: held while the run is trained and stored (:func:`dimreturn.sweep.run_and_store`),
+        machine: held while the run is trained and stored (:func:`dimreturn.campaign.sweep.run_and_store`),
         so that a second process needing the same config -- notebooks executed side by side, two
         sweeps of one store -- waits, then finds the record. The lock files live in the temporary
         directory, not in the store, which may be committed."""
@@ -203,7 +203,7 @@ class Store:
 
     def busy(self, config: Config) -> bool:
         """Whether another process holds ``config``'s lock now (:meth:`lock`), i.e. is training
-        it: a sweep starts what no one else is training first (:class:`dimreturn.plan.Queue`)."""
+        it: a sweep starts what no one else is training first (:class:`dimreturn.campaign.plan.Queue`)."""
         with open(self._lock_file(config), "w") as handle:
             try:
                 fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -42,14 +42,14 @@ Conventions (:func:`count_jaxpr`):
 * a primitive without a rule counts nothing and is listed in ``unknown``.
 
 :func:`flops_per_update` applies this to one gradient update of a config (one seed):
-:meth:`dimreturn.train.Train.update` traced on the shapes of the run's state. The FLOPs inside
-:data:`dimreturn.models.MODEL_SCOPE` (each step of the dynamics model within a rollout: the
+:meth:`dimreturn.rl.train.Train.update` traced on the shapes of the run's state. The FLOPs inside
+:data:`dimreturn.rl.models.MODEL_SCOPE` (each step of the dynamics model within a rollout: the
 simulator for the oracle, the ensemble for the learned model) are counted apart as
 ``model_flops``, the model's share of the update.
 
 Tracing one config's update takes one to ten seconds (the simulator's step is traced anew for
 every config), so the counts of the figures' grids at every budget are committed in
-``src/dimreturn/measured/flops.json`` (:class:`FlopTable`), made by ``python -m dimreturn.flops --write``;
+``src/dimreturn/measured/flops.json`` (:class:`FlopTable`), made by ``python -m dimreturn.campaign.flops --write``;
 :func:`update_count` reads a count there when the table was made with the packages installed
 now, and traces the config otherwise. ``tests/test_flops.py`` compares two of its smoke entries
 (SAC-CE-oracle, DQN) with a fresh trace, which a change of the networks, the targets or the
@@ -491,7 +491,7 @@ def default_table_path() -> Path:
 
 def package_versions() -> dict[str, str | None]:
     """The installed versions of :data:`PACKAGES`."""
-    from dimreturn import provenance
+    from dimreturn.campaign import provenance
 
     return {name: version for name, version in provenance.package_versions().items() if name in PACKAGES}
 
@@ -537,7 +537,7 @@ def _table() -> FlopTable:
 
 def update_count(config: Config, table: bool = True) -> UpdateCount:
     """:class:`UpdateCount` of one gradient update of ``config``'s agent, one seed:
-    :meth:`dimreturn.train.Train.update` (the agent's update with its divergence check) traced
+    :meth:`dimreturn.rl.train.Train.update` (the agent's update with its divergence check) traced
     with ``jax.make_jaxpr`` on the shapes of the run's state (``jax.eval_shape`` of its init; no
     training, no compilation). Cached in-process by ``config.key``; ``table``: read from the
     committed :class:`FlopTable` when it has the key and was made with the installed packages.
@@ -552,8 +552,8 @@ def update_count(config: Config, table: bool = True) -> UpdateCount:
 
 def trace_count(config: Config) -> UpdateCount:
     """:func:`update_count` of ``config`` traced now (the table unread), and cached in-process."""
-    from dimreturn.models import MODEL_SCOPE
-    from dimreturn.train import Train
+    from dimreturn.rl.models import MODEL_SCOPE
+    from dimreturn.rl.train import Train
 
     t0 = time.perf_counter()
     train = Train(config)  # its update is one seed's, whatever the config's seed count
@@ -611,7 +611,7 @@ def write_table(budgets: Sequence[str], grids: Sequence[str] = TABLE_GRIDS,
     """Trace every config of ``grids`` at ``budgets`` and write them as the :class:`FlopTable` at
     ``path`` (default :func:`default_table_path`), keeping its other entries when it was made
     with the installed packages."""
-    from dimreturn.grids import GRIDS
+    from dimreturn.campaign.grids import GRIDS
 
     old = FlopTable.load(path)
     table = old if old.current else FlopTable()
@@ -625,13 +625,13 @@ def write_table(budgets: Sequence[str], grids: Sequence[str] = TABLE_GRIDS,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dimreturn.flops --budget smoke [--grid sac_main]``: the table of
+    """``python -m dimreturn.campaign.flops --budget smoke [--grid sac_main]``: the table of
     :func:`flops_table` for a budget's configs, traced now, printed as Markdown; ``--write``:
     the configs of :data:`TABLE_GRIDS` at every budget traced into the package's ``measured/flops.json``."""
     from dimreturn.config import BUDGET_NAMES
-    from dimreturn.grids import GRIDS
+    from dimreturn.campaign.grids import GRIDS
 
-    parser = argparse.ArgumentParser(prog="python -m dimreturn.flops", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m dimreturn.campaign.flops", description=__doc__.splitlines()[0])
     parser.add_argument("--budget", choices=BUDGET_NAMES, action="append", help="budgets (default: smoke; "
                         "with --write, all)")
     parser.add_argument("--grid", action="append", choices=sorted(GRIDS), help="grids (default: all; with "

@@ -147,7 +147,7 @@ def devices() -> dict[str, Any]:
 
 
 def collect(compiler_options: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Everything :mod:`dimreturn.store` records about the environment of a run: what
+    """Everything :mod:`dimreturn.campaign.store` records about the environment of a run: what
     reproducing it bit for bit needs (code, packages, CPU instruction set, XLA's settings,
     ``compiler_options`` as in :func:`xla_state`) and where it ran."""
     return dict(

@@ -1,7 +1,7 @@
 """Planning runs with their estimated costs: what the missing runs take on ``jobs`` parallel
 slots, and which of them fit a deadline.
 
-Estimates come from the cost model (:func:`dimreturn.costs.default_estimate`: runs measured on
+Estimates come from the cost model (:func:`dimreturn.campaign.costs.default_estimate`: runs measured on
 this machine, less what a run's checkpoint already holds). Every function here takes the
 estimator as an argument, an :data:`Estimator`, so that tests pass a fake cost table; this
 module imports nothing of the cost model.
@@ -14,7 +14,7 @@ time); without a deadline such runs go last. :func:`plan_deadline` simulates ``j
 with the queue from ``now``. The local executor asks the same queue at the real clock each
 time a slot frees, so the real finishing times replace the simulated ones: a run that ends
 early leaves room for a run the simulation left out. Given a ``busy`` test (another process is
-training that config now: :meth:`dimreturn.store.Store.busy`), the queue starts the runs no one
+training that config now: :meth:`dimreturn.campaign.store.Store.busy`), the queue starts the runs no one
 else is training first and waits for the others' records last, so that two processes needing
 the same grid (two notebooks, two sweeps of one store) split it instead of one trailing the other.
 """
@@ -30,7 +30,7 @@ from dimreturn.config import Config
 
 
 class Estimate(Protocol):
-    """What planning reads of a cost estimate (:class:`dimreturn.costs.Estimate` is one)."""
+    """What planning reads of a cost estimate (:class:`dimreturn.campaign.costs.Estimate` is one)."""
 
     total_s: float
 

@@ -1,10 +1,10 @@
 """The dynamics models that do not learn and the one rollout that every expansion uses.
 
-A model (:class:`~dimreturn.contracts.DynamicsModel`) turns a replay entry into a rollout
+A model (:class:`~dimreturn.rl.contracts.DynamicsModel`) turns a replay entry into a rollout
 state (:meth:`start`) and steps it (:meth:`step`), returning the next state, observation, reward and termination. The
 **oracle** restarts the simulator from the stored snapshot, so its rollouts are the true
 dynamics (and differentiable: actor expansion back-propagates through the physics). The
-**ensemble** (``dimreturn.ensemble``) predicts from observations alone.
+**ensemble** (``dimreturn.rl.ensemble``) predicts from observations alone.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ import jax.numpy as jnp
 from flax import struct
 
 from dimreturn.config import Config
-from dimreturn.contracts import DynamicsModel, RolloutPolicy, Schedule
+from dimreturn.rl.contracts import DynamicsModel, RolloutPolicy, Schedule
 from dimreturn.envs.base import Env, tree_where
 
 #: ``jax.named_scope`` of each model step in :func:`rollout`: it names those operations in the
-#: jaxpr (metadata only, the computation is the same), so that :mod:`dimreturn.flops` can count
+#: jaxpr (metadata only, the computation is the same), so that :mod:`dimreturn.campaign.flops` can count
 #: the model's share of an update (the simulator's, for the oracle).
 MODEL_SCOPE = "dynamics_model"
 
@@ -36,7 +36,7 @@ class Unlearned:
 
     @classmethod
     def for_run(cls, config: Config, env: Env, schedule: Schedule) -> "Unlearned":
-        """The model of a run (a :data:`~dimreturn.contracts.ModelFactory`): it needs the env alone."""
+        """The model of a run (a :data:`~dimreturn.rl.contracts.ModelFactory`): it needs the env alone."""
         del config, schedule
         return cls(env)
 

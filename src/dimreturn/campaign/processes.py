@@ -1,7 +1,7 @@
 """One pool of worker processes and one way of stopping them, for everything that runs work apart.
 
-A sweep trains each run (:mod:`dimreturn.sweep`) and the cost model times each probe
-(:mod:`dimreturn.costs`) in a process of its own: a fresh spawned process per item, so that JAX's
+A sweep trains each run (:mod:`dimreturn.campaign.sweep`) and the cost model times each probe
+(:mod:`dimreturn.campaign.costs`) in a process of its own: a fresh spawned process per item, so that JAX's
 state (its compiled programs, its memory) never leaks from one to the next, and so that a run
 that dies (killed, out of memory) fails only itself. :func:`spawned` is that pool;
 :func:`signals_raise` turns SIGINT and SIGTERM into an exception, so that the ``finally`` of

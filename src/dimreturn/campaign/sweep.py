@@ -1,7 +1,7 @@
 """Run a named grid at a budget into the results store, skipping what is stored.
 
-:func:`sweep` resolves a grid (:mod:`dimreturn.grids`) into configs, checks the store
-(:mod:`dimreturn.store`) and hands what is missing to an executor:
+:func:`sweep` resolves a grid (:mod:`dimreturn.campaign.grids`) into configs, checks the store
+(:mod:`dimreturn.campaign.store`) and hands what is missing to an executor:
 
 ``local``
     in this process, one run after another (``jobs=1``, the default); with ``jobs=2`` each run
@@ -24,7 +24,7 @@ lock and written once, atomically, so two processes sharing a store never train 
 killed sweep resumes where it stopped when started again. JAX's persistent compilation
 cache is on by default (:mod:`dimreturn.compile_cache`).
 
-Runs start longest estimate first (:mod:`dimreturn.plan`, estimates from :mod:`dimreturn.costs`),
+Runs start longest estimate first (:mod:`dimreturn.campaign.plan`, estimates from :mod:`dimreturn.campaign.costs`),
 and a ``deadline`` starts only runs expected to end by it: the ``local`` executor picks the
 next run at the real clock whenever a slot frees; ``submitit-local`` and ``slurm`` select the
 runs up front from the simulated schedule (for SLURM with ``array_parallelism`` tasks at a time
@@ -50,15 +50,15 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from tqdm.auto import tqdm
 
-from dimreturn import provenance
+from dimreturn.campaign import provenance
 from dimreturn.compile_cache import enable_compilation_cache
 from dimreturn.config import Config, describe
-from dimreturn.grids import Grid, get_grid
-from dimreturn.costs import default_estimate
-from dimreturn.plan import Estimator, Plan, Queue, hours, plan_deadline
-from dimreturn.processes import Interrupted, signals_raise, spawned  # noqa: F401  (Interrupted: re-exported)
-from dimreturn.records import RunResult
-from dimreturn.store import Quarantined, Store
+from dimreturn.campaign.grids import Grid, get_grid
+from dimreturn.campaign.costs import default_estimate
+from dimreturn.campaign.plan import Estimator, Plan, Queue, hours, plan_deadline
+from dimreturn.campaign.processes import Interrupted, signals_raise, spawned  # noqa: F401  (Interrupted: re-exported)
+from dimreturn.rl.records import RunResult
+from dimreturn.campaign.store import Quarantined, Store
 
 EXECUTORS = ("local", "submitit-local", "slurm")
 #: The environments a SLURM task can run in: the CPU lock's, or the CUDA lock's (:func:`cuda_python`).
@@ -71,16 +71,16 @@ CUDA_SETUP = ("unset JAX_PLATFORMS",)
 def cuda_python() -> Path:
     """The interpreter of the CUDA environment of the repository holding this package
     (``make venv DEVICE=cuda``)."""
-    from dimreturn.device import CUDA_VENV
+    from dimreturn.campaign.device import CUDA_VENV
 
-    return Path(__file__).resolve().parents[2] / CUDA_VENV / "bin" / "python"
+    return Path(__file__).resolve().parents[3] / CUDA_VENV / "bin" / "python"
 #: ``run_fn(config, progress=bool) -> RunResult``: what a sweep calls to train one config.
 RunFn = Callable[..., RunResult]
 
 
 def train_run(config: Config, progress: bool = True) -> RunResult:
-    """The default run function, :func:`dimreturn.train.run`, imported when first called."""
-    from dimreturn.train import run
+    """The default run function, :func:`dimreturn.rl.train.run`, imported when first called."""
+    from dimreturn.rl.train import run
 
     return run(config, progress=progress)
 
@@ -123,14 +123,14 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
                   compilation_cache: str | Path | None | bool = None, progress: bool = False) -> Outcome:
     """Train one config and store its record; the unit of work of every executor.
 
-    Runs under the key's lock (:meth:`~dimreturn.store.Store.lock`) and does nothing if a
+    Runs under the key's lock (:meth:`~dimreturn.campaign.store.Store.lock`) and does nothing if a
     valid record is stored already (a requeued task, a second sweep, another process that held
     the lock first): each config is trained and written once. Exceptions of the run are caught
     and logged in the store: one bad config stops nothing. Once the record is stored, the run's
-    checkpoint (:mod:`dimreturn.checkpoint`) is removed. ``compilation_cache``: a directory,
+    checkpoint (:mod:`dimreturn.rl.checkpoint`) is removed. ``compilation_cache``: a directory,
     None for the default one, False for none.
     """
-    from dimreturn import checkpoint
+    from dimreturn.rl import checkpoint
 
     store = Store(results)
     try:
@@ -169,7 +169,7 @@ def _child(task: Task, config: Config, send) -> None:
 
 def _in_subprocesses(queue: Queue, task: Task, jobs: int, store: Store,
                      clock: Callable[[], float]) -> Iterator[Outcome]:
-    """``jobs`` runs at a time, each in a fresh spawned process (:func:`dimreturn.processes.spawned`);
+    """``jobs`` runs at a time, each in a fresh spawned process (:func:`dimreturn.campaign.processes.spawned`);
     a process that dies without an answer (killed, out of memory) fails only its run. A free slot
     takes the queue's next run at the real clock. Closed early (an interrupt, an error), no
     process outlives the sweep."""
@@ -183,7 +183,7 @@ class ClusterTask:
     """A submitit task: one config, checkpointable so that a preempted task is requeued.
 
     The requeued task runs the same config: the training run resumes from its last checkpoint
-    (:mod:`dimreturn.checkpoint`, in the home directory by default, so on any node of a cluster
+    (:mod:`dimreturn.rl.checkpoint`, in the home directory by default, so on any node of a cluster
     that shares it; elsewhere set ``DIMRETURN_CHECKPOINTS`` to a shared filesystem), and a
     record its earlier attempt stored makes it a no-op.
     """
@@ -456,13 +456,13 @@ def run_configs(name: str, budget: str, configs: Sequence[Config], *, dropped: S
 
     ``jobs``: runs at a time for ``local`` (more than one: each in a subprocess) and
     ``submitit-local``; SLURM throttles by ``cluster.array_parallelism``. ``run_fn`` replaces
-    :func:`dimreturn.train.run` (it must be picklable for the subprocess and cluster
+    :func:`dimreturn.rl.train.run` (it must be picklable for the subprocess and cluster
     executors). ``compilation_cache``: a directory, None for
     :func:`~dimreturn.compile_cache.default_cache_dir`, False for none. ``wait=False`` returns
     once a SLURM array is submitted. ``deadline``: a ``clock()`` time (default: ``time.time``)
     by which the started runs are expected to end; runs that do not fit, and runs without an
-    estimate, are left out and listed in the summary (:mod:`dimreturn.plan`). ``estimate``:
-    the cost table (default :func:`dimreturn.costs.estimate`). Prints and returns the
+    estimate, are left out and listed in the summary (:mod:`dimreturn.campaign.plan`). ``estimate``:
+    the cost table (default :func:`dimreturn.campaign.costs.estimate`). Prints and returns the
     :class:`Summary`.
     """
     if executor not in EXECUTORS:
@@ -510,7 +510,7 @@ def dry_run(grid: str | Grid, budget: str, results: str | Path, *, jobs: int = 1
             estimate: Estimator | None = None, now: float | None = None, **overrides) -> str:
     """The report of ``sweep --dry-run``: a line per config (stored; or missing, with its
     estimate and when the plan starts it at ``jobs``, or that the deadline leaves it out), what
-    the budget drops, and the plan's summary line (:meth:`~dimreturn.plan.Plan.summary`)."""
+    the budget drops, and the plan's summary line (:meth:`~dimreturn.campaign.plan.Plan.summary`)."""
     grid = get_grid(grid)
     resolved = grid.resolve(budget, **overrides)
     store = Store(results, read_only=True)  # an invalid record is reported, not moved
