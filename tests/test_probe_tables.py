@@ -71,3 +71,14 @@ def test_the_target_figure_draws_each_model_from_h0_with_the_mean_over_seeds():
     np.testing.assert_allclose(var_lines["oracle"].get_ydata(), [1.0, 2.0, 4.0])
     np.testing.assert_allclose(var_lines["learned model (NN)"].get_xdata(), [0, 1, 3])
     np.testing.assert_allclose(var_lines["learned model (NN)"].get_ydata(), [1.0, 20.0, 40.0])
+
+
+def test_the_gradient_figure_draws_the_probe_against_h_per_model():
+    runs = probed_run("hopper")
+    fig = fg.probe_gradients(tidy.probe_runs(runs, "actor_grad_std"))
+    (panel,) = [ax for ax in fig.axes if ax.get_title()]
+    lines = {ln.get_label(): ln for ln in panel.get_lines()}
+    # per seed the mean over the two probed checkpoints (0.2, 0.3): scale (H + 1) + seed + 0.25; mean over seeds 0-2
+    np.testing.assert_allclose(lines["oracle"].get_ydata(), [1.0 + 1.25, 2.0 + 1.25, 4.0 + 1.25])
+    np.testing.assert_allclose(lines["learned model (NN)"].get_ydata(), [1.0 + 1.25, 20.0 + 1.25, 40.0 + 1.25])
+    assert panel.get_yscale() == "log" and list(panel.get_xticks()) == [0, 1, 3]

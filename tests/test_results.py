@@ -1,6 +1,7 @@
 """Every record committed in ``results/`` is valid for the current code: complete, its key the hash
-of its config, and its config one that the current grids resolve at its budget (so a change of a
-budget or a default that would orphan committed records fails here, not silently in the book)."""
+of its config, and its config one that the current grids (or the campaign's cells not yet in them)
+resolve at its budget (so a change of a budget or a default that would orphan committed records
+fails here, not silently in the book)."""
 
 import json
 import re
@@ -11,6 +12,7 @@ import pytest
 
 from dimreturn.config import Config
 from dimreturn.campaign.costs import budget_configs
+from dimreturn.campaign.grids import campaign_configs
 from dimreturn.campaign.store import Store
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -23,9 +25,10 @@ def test_a_committed_record_is_valid_and_current(key):
     assert problems == [], f"record {key}: {'; '.join(problems)}"
     config = Config.from_dict(json.loads((RESULTS / key / "config.json").read_text()))
     assert config.key == key
-    current = {c.key for c in budget_configs(config.budget)}
+    # the book's grids, and the campaign's cells that have not joined them yet
+    current = {c.key for c in budget_configs(config.budget) + campaign_configs(config.budget)}
     assert key in current, (f"record {key} ({config.method} {config.env} H={config.horizon} at {config.budget}) "
-                            f"is no config of the current grids at its budget")
+                            f"is no config of the current grids or the campaign at its budget")
     prov = json.loads((RESULTS / key / "provenance.json").read_text())
     commit = prov["git"]["commit"]
     assert re.fullmatch(r"[0-9a-f]{40}", commit or "") and not prov["git"]["dirty"], \

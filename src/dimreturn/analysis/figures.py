@@ -553,22 +553,40 @@ _MODEL_STYLE = {"oracle": (OKABE_ITO[0], "o", "oracle"), "ensemble": (OKABE_ITO[
 def probe_targets(variance: pd.DataFrame, bias: pd.DataFrame, *, envs: Sequence[str] | None = None,
                   title: str | None = None) -> matplotlib.figure.Figure:
     """The Q4 probes (:func:`dimreturn.analysis.tidy.probe_runs` of ``target_var`` and
-    ``target_bias``): against H, (1) the variance over particles of the CE target of ``Q(s, a)``
+    ``target_bias``) against H: (1) the variance over particles of the CE target of ``Q(s, a)``
     and (2) its bias against Monte Carlo returns, one column per env, one line per model (the
-    oracle; the ensemble fitted at the checkpoint). Each point: per seed, the mean over the
-    probed checkpoints and the replayed pairs; the line the mean over seeds, the band their
-    range. H = 0 (the one-step target, no model) is shared by both lines."""
+    oracle; the ensemble fitted at the checkpoint); see :func:`_probe_panels`."""
     t = variance.merge(bias[["key", "seed", "step", "horizon", "method", "target_bias"]],
                        on=["key", "seed", "step", "horizon", "method"], how="outer") if len(variance) else variance
-    title = title if title is not None else "CE targets at the checkpoints of plain SAC runs (probes)"
+    return _probe_panels(t, [("target_var", "target variance\n(over particles)", True),
+                             ("target_bias", "target bias\n(target − MC)", False)], envs,
+                         title if title is not None else "CE targets at the checkpoints of plain SAC runs (probes)")
+
+
+def probe_gradients(gradients: pd.DataFrame, *, envs: Sequence[str] | None = None,
+                    title: str | None = None) -> matplotlib.figure.Figure:
+    """The Q5 probe (:func:`dimreturn.analysis.tidy.probe_runs` of ``actor_grad_std``) against
+    H: the std over policy parameters of actor expansion's gradient from the checkpoint's policy
+    and critic, one column per env, one line per model; see :func:`_probe_panels`."""
+    return _probe_panels(gradients, [("actor_grad_std", "actor-expansion\ngradient std", True)], envs,
+                         title if title is not None else
+                         "Actor-expansion gradients at the checkpoints of plain SAC runs (probes)")
+
+
+def _probe_panels(t: pd.DataFrame, rows, envs, title) -> matplotlib.figure.Figure:
+    """Probe columns against H: one row per ``(column, label, log axis)``, one column per env,
+    one line per model. Each point: per seed, the mean over the probed checkpoints (and the
+    replayed states or pairs); the line the mean over seeds, the band their range. H = 0 (no
+    model) starts both lines."""
     if t.empty:
-        return unavailable("no run of this build measured the probes (dimreturn.rl.probes)", title)
+        return unavailable("no run of this build measured the probes (dimreturn.probes)", title)
     t = t.assign(model=t["model"].where(t["horizon"] > 0, None))
     env_list = _order_envs(t["env"].unique() if envs is None else [e for e in envs if e in set(t["env"])])
-    rows = [("target_var", "target variance\n(over particles)", True), ("target_bias", "target bias\n(target − MC)", False)]
+    horizons = sorted(int(h) for h in t["horizon"].unique())
     with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(2, len(env_list), squeeze=False, sharex=True,
-                                 figsize=(max(3.0, 2.6 * len(env_list)) + 0.6, 4.4), layout="constrained")
+        fig, axes = plt.subplots(len(rows), len(env_list), squeeze=False, sharex=True,
+                                 figsize=(max(3.0, 2.6 * len(env_list)) + 0.6, 0.6 + 1.9 * len(rows)),
+                                 layout="constrained")
         for c, env in enumerate(env_list):
             d = t[t["env"] == env]
             axes[0, c].set_title(env_label(env))
@@ -590,7 +608,9 @@ def probe_targets(variance: pd.DataFrame, bias: pd.DataFrame, *, envs: Sequence[
                 else:
                     ax.axhline(0.0, color="#777777", lw=0.8, ls=":")
                 ax.set_xscale("symlog", linthresh=1.0)
+                ax.set_xticks(horizons)
                 ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda x, _p: f"{x:g}"))
+                ax.xaxis.set_minor_locator(ticker.NullLocator())
             axes[-1, c].set_xlabel("rollout horizon H")
         for r, (_, label, _) in enumerate(rows):
             axes[r, 0].set_ylabel(label)
