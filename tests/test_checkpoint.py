@@ -225,7 +225,7 @@ def test_the_code_fingerprint_covers_training_and_not_the_analysis(tmp_path, mon
 
     copy = tmp_path / "dimreturn"
     shutil.copytree(Path(dimreturn.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__"))
-    monkeypatch.setattr(checkpoint, "__file__", str(copy / "checkpoint.py"))
+    monkeypatch.setattr(checkpoint, "__file__", str(copy / "rl" / "checkpoint.py"))
     request.addfinalizer(checkpoint.source_digest.cache_clear)  # the real package's digest again after
 
     def digest():
@@ -235,5 +235,5 @@ def test_the_code_fingerprint_covers_training_and_not_the_analysis(tmp_path, mon
     (copy / "analysis" / "figures.py").write_text((copy / "analysis" / "figures.py").read_text() + "\n# x\n")
     (copy / "book" / "page.py").write_text((copy / "book" / "page.py").read_text() + "\n# x\n")
     assert digest() == before
-    (copy / "estimators.py").write_text((copy / "estimators.py").read_text() + "\n# x\n")
+    (copy / "rl" / "estimators.py").write_text((copy / "rl" / "estimators.py").read_text() + "\n# x\n")
     assert digest() != before
