@@ -271,6 +271,32 @@ def test_final_performance_gap_is_zero_for_identical_runs():
     assert (g["lo"] <= 0).all() and (g["hi"] >= 0).all()
 
 
+def test_model_gaps_pair_each_expansion_with_its_learned_model_only_where_both_ran():
+    t = syn.learning_curves(envs=("inverted_pendulum",), methods=("sac-ce-oracle", "sac-ae-oracle"), horizons=(0, 1, 3),
+                            seeds=3, num_evals=6, diverge=False)
+    ce_nn = t[(t.horizon > 0) & (t.method == "sac-ce-oracle")].assign(method="sac-ce-ensemble", model="ensemble",
+                                                                      key=lambda d: d["key"] + "-ens")
+    both = pd.concat([t, ce_nn])
+    assert ag.model_pairs(both) == [("sac-ce-oracle", "sac-ce-ensemble")]  # AE has no learned-model runs
+    assert ag.model_pairs(both, "ddpg") == []
+    gaps = ag.model_gaps(both)
+    assert list(gaps) == ["SAC-CE"]
+    assert gaps["SAC-CE"]["horizon"].tolist() == [1, 3] and np.allclose(gaps["SAC-CE"]["estimate"], 0.0)
+
+
+def test_final_model_fit_is_the_iqm_over_seeds_at_each_runs_last_checkpoint():
+    t = make_table({("a", "sac-ce-ensemble", 1): {s: [0, 0, 0, 0] for s in range(4)},
+                    ("a", "sac", 0): {s: [0, 0, 0, 0] for s in range(4)}})
+    nll = {0: 9.0, 1: 2.0, 2: 4.0, 3: -50.0}  # last checkpoint; IQM over 4 seeds = mean of the middle two = 3
+    t["model_nll"] = np.where(t.step == STEPS[-1], t.seed.map(nll), 1e6)  # earlier checkpoints must not count
+    t["model_mse"] = np.where(t.step == STEPS[-1], t.seed.map({0: 1.0, 1: np.nan, 2: 3.0, 3: 2.0}), 1e6)
+    fit = ag.final_model_fit(t)
+    assert fit.index.tolist() == [("a", "sac-ce-ensemble", 1)]  # the oracle-free baseline has no model
+    assert fit.loc[("a", "sac-ce-ensemble", 1), "model_nll"] == pytest.approx(3.0)
+    assert fit.loc[("a", "sac-ce-ensemble", 1), "model_mse"] == pytest.approx(2.0)  # finite values 1, 2, 3: IQM 2
+    assert ag.final_model_fit(t[t.method == "sac"]).empty
+
+
 # ----- tables ---------------------------------------------------------------------------------
 def test_hyperparameter_table_comes_from_the_config():
     raw = tables.hyperparameter_table(formatted=False)

@@ -732,6 +732,36 @@ def final_performance_gap(table: pd.DataFrame, oracle: str, ensemble: str, *, co
     return pd.DataFrame(rows, columns=GAP_COLUMNS)
 
 
+def model_pairs(table: pd.DataFrame, agent: str = "sac") -> list[tuple[str, str]]:
+    """The (oracle, learned model) method pairs of ``agent`` that ``table`` has both of, CE before
+    AE: the pairs whose gap answers the paper's Q2 (arXiv 2412.20537, Section 3)."""
+    present = set(present_methods(table, agent))
+    pairs = [(f"{agent}-{s}-oracle", f"{agent}-{s}-ensemble") for s in ("ce", "ae")]
+    return [p for p in pairs if set(p) <= present]
+
+
+def model_gaps(table: pd.DataFrame, agent: str = "sac", *, envs: Sequence[str] | None = None,
+               confidence: float = 0.95) -> dict[str, pd.DataFrame]:
+    """Per pair of :func:`model_pairs`, labelled 'SAC-CE' etc.: oracle minus learned model in
+    end-of-training score at each H (:func:`final_performance_gap`)."""
+    short = {"critic": "CE", "actor": "AE"}
+    return {f"{agent.upper()}-{short[parse_method(oracle)[1]]}":
+            final_performance_gap(table, oracle, ensemble, envs=envs, confidence=confidence)
+            for oracle, ensemble in model_pairs(table, agent)}
+
+
+def final_model_fit(table: pd.DataFrame, columns: Sequence[str] = ("model_nll", "model_mse")) -> pd.DataFrame:
+    """The learned ensemble's held-out fit at each run's last checkpoint: ``columns`` (one-step
+    NLL and MSE), IQM over seeds (finite values only), per env, method and H. Empty where the
+    table has no learned-model run."""
+    cols = [c for c in columns if c in table]
+    ens = table[table["model"] == "ensemble"] if "model" in table else table.iloc[:0]
+    if ens.empty or not cols:
+        return pd.DataFrame(columns=["env", "method", "horizon", *cols]).set_index(["env", "method", "horizon"])
+    last = ens[ens["step"] == ens.groupby("key")["step"].transform("max")]
+    return last.groupby(["env", "method", "horizon"])[cols].agg(lambda v: float(nan_iqm(v.to_numpy())))
+
+
 def particle_gaps(particles: pd.DataFrame, single: pd.DataFrame, methods: Sequence[str], *,
                   envs: Sequence[str] | None = None, confidence: float = 0.95) -> pd.DataFrame:
     """Per method of ``methods`` run in both tables and H > 0: the runs of ``particles`` (several

@@ -678,9 +678,7 @@ def compounding_error(table: pd.DataFrame, *, agent: str = "sac", envs: Sequence
                            title if title is not None else f"{agent.upper()}: model error and its cost")
     envs = _order_envs(ens["env"].unique() if envs is None else envs)
     present = set(ag.present_methods(table, agent))
-    if pairs is None:
-        pairs = [(f"{agent}-{s}-oracle", f"{agent}-{s}-ensemble") for s in ("ce", "ae")]
-    pairs = [p for p in pairs if p[0] in present and p[1] in present]
+    pairs = ag.model_pairs(table, agent) if pairs is None else [p for p in pairs if set(p) <= present]
     env_colors = dict(zip(envs, OKABE_ITO))
     markers = {"CE": "o", "AE": "s", "Retrace": "^"}
     with plt.rc_context(_STYLE):
