@@ -63,6 +63,31 @@ def test_toc_lists_every_chapter_and_only_existing_notebooks():
 # ----- the pieces, without training anything ------------------------------------------------------
 
 
+def test_no_paragraph_of_prose_is_written_in_two_notebooks():
+    """Text several pages share lives once, in dimreturn.book.prose; a notebook's markdown cells
+    hold only their own (a paragraph of three lines or more, compared whitespace-blind)."""
+    seen: dict[str, str] = {}
+    for path in sorted((book.root() / "notebooks").glob("*.ipynb")):
+        for cell in nbformat.read(path, as_version=4).cells:
+            if cell.cell_type != "markdown":
+                continue
+            for para in cell.source.split("\n\n"):
+                if para.count("\n") < 2:
+                    continue
+                text = " ".join(para.split())
+                assert seen.setdefault(text, path.name) == path.name, (path.name, seen[text], text[:80])
+
+
+@pytest.mark.parametrize("agent", ["sac", "ddpg", "dqn"])
+def test_shared_prose_names_the_agents_baseline_and_refuses_what_it_lacks(agent):
+    assert f"the {agent.upper()} baseline's best IQM" in " ".join(book.prose.beyond("profiles", agent).split())
+    assert ("MinAtar" in book.prose.beyond("cost", agent)) == (agent == "dqn")
+    with pytest.raises(ValueError, match="allowed: intro, improvement, profiles, cost, saturation"):
+        book.prose.beyond("ablation", agent)
+    with pytest.raises(ValueError, match="allowed: sac, ddpg, dqn"):
+        book.prose.beyond("intro", "ppo")
+
+
 def test_page_runs_what_is_missing_and_reads_the_rest(tmp_path):
     from sweep_fakes import FakeRun
 

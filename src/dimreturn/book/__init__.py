@@ -10,6 +10,8 @@ Its parts, one job each:
     lack, states the budget and the provenance of its numbers, and shows and saves figures;
 :mod:`dimreturn.book.tables`
     the budget tables of the *Budgets* page;
+:mod:`dimreturn.book.prose`
+    the explanations several pages share, written once;
 :mod:`dimreturn.book.driver`
     the build: papermill executes every notebook, Jupyter Book renders them
     (``python -m dimreturn.book``, which is ``dimreturn book``).
@@ -20,9 +22,10 @@ tables, and never imports the driver, so a page opened in Jupyter loads neither 
 Jupyter Book.
 """
 
+from dimreturn.book import prose
 from dimreturn.book.chapters import CHAPTER_BY_NAME, CHAPTERS, Chapter, figures_dir, resolve, root
 from dimreturn.book.page import Page, RunsFailed, provenance_lines, setup
 from dimreturn.book.tables import budget_summary, budget_table, campaign_table, cut_table, grid_table, steps_table
 
 __all__ = ["CHAPTERS", "CHAPTER_BY_NAME", "Chapter", "Page", "RunsFailed", "budget_summary", "budget_table",
-           "campaign_table", "cut_table", "figures_dir", "grid_table", "provenance_lines", "resolve", "root", "setup", "steps_table"]
+           "campaign_table", "cut_table", "figures_dir", "grid_table", "prose", "provenance_lines", "resolve", "root", "setup", "steps_table"]

@@ -1,0 +1,101 @@
+"""Text that several pages share, written once.
+
+The continuous and the discrete page end with the same "Beyond the paper" section and every
+paper section with the same "findings" section; their explanations live here, so a page's cells
+hold a heading and a call. Sentences computed from a run's numbers are not here but in
+:mod:`dimreturn.analysis.narrative`.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+from dimreturn.analysis import findings as _findings
+from dimreturn.analysis.beyond import PAPER_PEAK
+from dimreturn.analysis.labels import FAILS, HOLDS, UNMEASURED, UNSETTLED
+
+#: What the paper says about the saturating horizon, per agent (arXiv 2412.20537, Section 3).
+_PAPER_SATURATION = {
+    "sac": f"every SAC variant peaks at most at H = {PAPER_PEAK} (critic expansion and Retrace), and actor "
+           f"expansion gets worse for long horizons",
+    "ddpg": f"DDPG shows the same diminishing return as SAC: a peak at most at H = {PAPER_PEAK}",
+    "dqn": "neither DQN-CE (oracle) nor DQN-Retrace benefits from longer horizons, so the saturating horizon "
+           "should be H = 0",
+}
+
+#: The part of an update's FLOPs that the model's steps take, per kind of agent.
+_MODEL_FLOPS = {
+    "continuous": "the dynamics model's steps (the simulator's for the oracle, the ensemble's for NN; 0 for the "
+                  "model-free methods)",
+    "dqn": "the oracle's steps through the MinAtar game (0 for Retrace)",
+}
+
+_BEYOND = {
+    "intro": """\
+Not in the paper: three questions its figures leave open, answered from the same stored runs
+(nothing is trained for them). Every statistic uses each run's *per-seed final score*: the
+seed's end-of-training score (its mean normalized return over the last 10 % of checkpoints), so
+the IQM of these scores is the end-of-training score above. The probability of improvement and
+the performance profiles carry rliable's 95 % stratified-bootstrap CIs (Agarwal et al. 2021,
+seeds resampled within each env); the cost and the saturating horizon use the t-intervals of the
+end-of-training score and of differences.""",
+    "improvement": """\
+For each method and H > 0, rliable's probability of improvement: the chance that a seed at H
+scores above a seed of the comparison run, averaged over envs, against H = 0 (does expansion
+help at all?) and against the previous H of the grid (does *this* step still help?). 0.5
+(dashed) is no difference; a CI wholly above 0.5 is a gain one can be sure of at these seeds, a
+CI across 0.5 is not. Diminishing returns show as "over the previous H" falling to 0.5 while
+"over H = 0" stays high.""",
+    "profiles": """\
+Per method, one curve per H: the fraction of all (seed, env) final scores above a normalized
+score $\\tau$, with its CI band (rliable's score distributions). The dotted line is $\\tau = 1$, the
+{baseline} baseline's best IQM. A curve lying to the right of another is better at every threshold;
+curves that cross tell a trade (e.g. a higher best case bought with more failures), which a
+single mean hides.""",
+    "cost": """\
+The end-of-training score (as above, mean over envs, 95 % interval) of each method and H against what it
+costs: the run time per seed and collected transition, `run_s / (seeds * total_steps)`, as each
+run measured it (compile time excluded; read from the records' provenance), on a log axis. One
+line per method through its horizons; H = 0, shared by all, is the black star. The panel names
+the machine that measured the times: compare methods and horizons, not machines. The second
+panel puts the same points against the floating-point operations of one gradient update of one
+seed, counted from each run's config (`dimreturn.campaign.flops`: the update's jaxpr, traced on shapes,
+nothing compiled or run, each loop body counted as often as it runs; XLA's own cost analysis
+counts a loop body once, so H steps through the simulator would count as one). A FLOP count
+does not depend on the machine, and it counts work, not time: a batch of network passes and a
+chain of simulator steps cost the same per FLOP here, but not on a GPU, where only the first
+runs in parallel. The table gives both costs, and `model_flops_per_update`, the part of the
+FLOPs spent in {model_flops}.""",
+    "saturation": """\
+Per env and method (and aggregated over envs when there are several, at the horizons the method
+ran in all of them), the smallest H that the best H does not beat: the 95 % interval of the
+difference of their end-of-training scores reaches 0. Beyond it, more horizon buys nothing these
+seeds can tell apart. The paper: {paper}. The sentences below compare each row with that claim.""",
+}
+
+#: How to read a page's findings (the paragraph under its "findings at this budget" heading).
+FINDINGS = (
+    "Each claim of the paper that these runs can test, with the verdict computed from the tables above: "
+    f"*{HOLDS}*, *{FAILS}*, *{UNSETTLED}* (the 95 % interval is too wide, or the grid "
+    "too short, to tell; the finding then says what would settle it: the seeds per run that the measured spread "
+    f"between seeds implies, or the horizons the grid lacks) or *{UNMEASURED}* (no run of this build tests "
+    "it). A comparison of two runs is decided by the interval of their difference, never by whether two intervals "
+    "overlap. How each verdict is reached, and the margin that \"only marginally\" allows: "
+    "`dimreturn.analysis.findings`; the seeds each open finding would need are tabled on the "
+    "[Budgets](budgets.ipynb) page.")
+
+
+def beyond(part: str, agent: str) -> str:
+    """The explanation of one part of the "Beyond the paper" section (``intro``, ``improvement``,
+    ``profiles``, ``cost``, ``saturation``) for ``agent``'s runs ('sac', 'ddpg', 'dqn')."""
+    if part not in _BEYOND:
+        raise ValueError(f"part = {part!r} is not allowed; allowed: {', '.join(_BEYOND)}")
+    if agent not in _PAPER_SATURATION:
+        raise ValueError(f"agent = {agent!r} is not allowed; allowed: {', '.join(_PAPER_SATURATION)}")
+    return _BEYOND[part].format(baseline=agent.upper(), paper=_PAPER_SATURATION[agent],
+                                model_flops=_MODEL_FLOPS["dqn" if agent == "dqn" else "continuous"])
+
+
+def findings(found: Mapping[str, "_findings.Finding"]) -> str:
+    """A page's findings section: how to read it (:data:`FINDINGS`), then one bullet per finding."""
+    return FINDINGS + "\n\n" + _findings.summary(found)
