@@ -43,13 +43,19 @@ def probes() -> list[Config]:
     return first + rest
 
 
-def plan(out: Path, seconds: float, install_s: float = 120.0, probes_s: float = 300.0) -> int:
+def plan(out: Path, seconds: float, install_s: float = 120.0, probes_s: float = 300.0,
+         wheels: Path | None = None) -> int:
     """The dry run: nothing installed, no device opened, nothing written."""
     from dimreturn.campaign import device as dev
     from dimreturn.campaign.sweep import dry_run
 
     print(f"device check into {out}, {seconds:.0f} s in all")
-    print(f"1. install: make venv DEVICE=cuda  (.venv-cuda from environment-cuda.lock; about {install_s:.0f} s)")
+    if wheels is None:
+        print(f"1. install: make venv DEVICE=cuda  (.venv-cuda from environment-cuda.lock; about {install_s:.0f} s)")
+    else:
+        found = sorted(p.name for p in wheels.glob("*.whl"))
+        print(f"1. install: the image's python3 and its JAX, with the {len(found)} wheels of {wheels} beside it "
+              f"(pip --target, first on PYTHONPATH): {', '.join(found)}")
     print("2. device: what JAX finds (stop unless it is a GPU)")
     print(f"3. cost probes, paper budget, at most {probes_s:.0f} s, into {out / 'costs.json'}:")
     for c in probes():
@@ -127,9 +133,10 @@ def main(argv=None) -> int:
     p.add_argument("step", choices=("plan", "device", "probes", "ratios"))
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--seconds", type=float, default=540.0, help="plan: the whole check's time")
+    p.add_argument("--wheels", type=Path, default=None, help="plan: the wheel folder of device_check.sh --wheels")
     args = p.parse_args(argv)
     if args.step == "plan":
-        return plan(args.out, args.seconds)
+        return plan(args.out, args.seconds, wheels=args.wheels)
     return {"device": device, "probes": run_probes, "ratios": ratios}[args.step](args.out)
 
 

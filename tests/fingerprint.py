@@ -65,10 +65,14 @@ def fingerprints() -> dict[str, dict]:
 
 def compare(before: Path, after: Path) -> int:
     a, b = json.loads(before.read_text()), json.loads(after.read_text())
-    moved = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    shared = sorted(set(a) & set(b))
+    moved = [k for k in shared if a[k] != b[k]]
     for k in moved:
-        print(f"differs: {k} ({(a.get(k) or b.get(k))['run']})")
-    print(f"{len(set(a) | set(b)) - len(moved)} of {len(set(a) | set(b))} identical")
+        print(f"differs: {k} ({a[k]['run']})")
+    for name, only in (("before", set(a) - set(b)), ("after", set(b) - set(a))):
+        for k in sorted(only):  # a config added or removed (its key changed): nothing to compare
+            print(f"only {name}: {k} ({(a if name == 'before' else b)[k]['run']})")
+    print(f"{len(shared) - len(moved)} of the {len(shared)} runs in both identical")
     return 1 if moved else 0
 
 

@@ -207,5 +207,39 @@ def test_the_device_checks_dry_run_prints_the_plan_and_its_estimate_and_touches_
     assert re.search(r"sac_main at paper: 31 runs, 0 stored, 31 missing: .*job-hours", text)
     assert not out.exists()
     bad = subprocess.run(["bash", str(ROOT / "benchmarks" / "device_check.sh"), "--dry"], capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr == ("device_check.sh: unknown option --dry; allowed: --dry-run and an "
-                                                  "output folder\n")
+    assert bad.returncode == 2 and bad.stderr == ("device_check.sh: unknown option --dry; allowed: --dry-run, "
+                                                  "--wheels DIR and an output folder\n")
+
+
+def test_the_device_check_with_carried_wheels_plans_the_images_python_and_refuses_an_empty_folder(tmp_path):
+    script = str(ROOT / "benchmarks" / "device_check.sh")
+    wheels = tmp_path / "whl"
+    wheels.mkdir()
+    env = {**os.environ, "PYTHON": sys.executable}
+    empty = subprocess.run(["bash", script, "--wheels", str(wheels)], capture_output=True, text=True, env=env)
+    assert empty.returncode == 2 and "holds no .whl file (make it with benchmarks/device_wheels.sh)" in empty.stderr
+    for name in ("brax-0.14.2-py3-none-any.whl", "pandas-2.3.3-cp312-cp312-manylinux_2_28_x86_64.whl"):
+        (wheels / name).write_bytes(b"")
+    out = tmp_path / "out"
+    done = subprocess.run(["bash", script, "--dry-run", "--wheels", str(wheels), str(out)], capture_output=True,
+                          text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert f"1. install: the image's python3 and its JAX, with the 2 wheels of {wheels} beside it" in done.stdout
+    assert "make venv" not in done.stdout and not out.exists()
+    missing = subprocess.run(["bash", script, "--wheels"], capture_output=True, text=True, env=env)
+    assert missing.returncode == 2 and "--wheels needs a folder of wheels" in missing.stderr
+
+
+def test_the_carried_wheels_are_the_locks_pins():
+    """device_wheels.sh names each package at environment.lock's version (checked against the
+    lock read here)."""
+    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "device_wheels.sh"), "--dry-run"], capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr
+    pins = done.stdout.split(": ", 1)[1].split()
+    lock = dict(re.findall(r"^([A-Za-z0-9_.-]+)==(\S+)", (ROOT / "environment.lock").read_text(), re.M))
+    lock = {k.lower(): v for k, v in lock.items()}
+    assert {"brax", "mujoco-mjx", "distrax", "tfp-nightly", "rliable", "pandas"} <= {p.split("==")[0] for p in pins}
+    for pin in pins:
+        name, version = pin.split("==")
+        assert lock[name.lower()] == version, pin

@@ -4,6 +4,10 @@ Every import counts, also those inside functions and under ``TYPE_CHECKING``."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import ast
 from pathlib import Path
 
@@ -87,6 +91,22 @@ def test_the_verdicts_need_no_plotting_library():
     graph = import_graph()
     for module in ("dimreturn.analysis.findings", "dimreturn.analysis.narrative", "dimreturn.analysis.beyond"):
         assert "dimreturn.analysis.figures" not in graph[module], module
+
+
+def test_training_and_sweeping_import_no_analysis_library(tmp_path):
+    """The command line's sweep (its every parser mounted) and the training loop load neither
+    rliable nor matplotlib: a GPU image that lacks them, or whose pandas breaks rliable's arch,
+    still trains (benchmarks/device_check.sh)."""
+    code = ("import sys\n"
+            "from dimreturn import cli\n"
+            f"cli.main(['sweep', 'sac_main', '--budget', 'smoke', '--envs', 'inverted_pendulum', '--horizons', '0', "
+            f"'--dry-run', '--results', {str(tmp_path / 'store')!r}])\n"
+            "import dimreturn.rl.train, dimreturn.campaign.costs\n"
+            "print(sorted(m for m in ('rliable', 'arch', 'matplotlib') if m in sys.modules))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout
 
 
 #: The floors, bottom first: a module may import its own floor and the floors below.

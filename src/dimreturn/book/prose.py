@@ -10,15 +10,14 @@ from __future__ import annotations
 
 from typing import Mapping
 
-from dimreturn.analysis import findings as _findings
-from dimreturn.analysis.beyond import PAPER_PEAK
-from dimreturn.analysis.labels import FAILS, HOLDS, UNMEASURED, UNSETTLED
+# dimreturn.analysis (rliable, matplotlib) is imported where it is used, not here: the command
+# line imports this package for its book options, and a sweep needs no analysis library.
 
 #: What the paper says about the saturating horizon, per agent (arXiv 2412.20537, Section 3).
-_PAPER_SATURATION = {
-    "sac": f"every SAC variant peaks at most at H = {PAPER_PEAK} (critic expansion and Retrace), and actor "
-           f"expansion gets worse for long horizons",
-    "ddpg": f"DDPG shows the same diminishing return as SAC: a peak at most at H = {PAPER_PEAK}",
+_PAPER_SATURATION = {  # {peak}: dimreturn.analysis.beyond.PAPER_PEAK
+    "sac": "every SAC variant peaks at most at H = {peak} (critic expansion and Retrace), and actor "
+           "expansion gets worse for long horizons",
+    "ddpg": "DDPG shows the same diminishing return as SAC: a peak at most at H = {peak}",
     "dqn": "neither DQN-CE (oracle) nor DQN-Retrace benefits from longer horizons, so the saturating horizon "
            "should be H = 0",
 }
@@ -73,16 +72,16 @@ difference of their end-of-training scores reaches 0. Beyond it, more horizon bu
 seeds can tell apart. The paper: {paper}. The sentences below compare each row with that claim.""",
 }
 
-#: How to read a page's findings (the paragraph under its "findings at this budget" heading).
-FINDINGS = (
+#: How to read a page's findings (the paragraph under its "findings at this budget" heading);
+#: {holds} etc. are the verdicts of dimreturn.analysis.labels.
+_FINDINGS = (
     "Each claim of the paper that these runs can test, with the verdict computed from the tables above: "
-    f"*{HOLDS}*, *{FAILS}*, *{UNSETTLED}* (the 95 % interval is too wide, or the grid "
-    "too short, to tell; the finding then says what would settle it: the seeds per run that the measured spread "
-    f"between seeds implies, or the horizons the grid lacks) or *{UNMEASURED}* (no run of this build tests "
-    "it). A comparison of two runs is decided by the interval of their difference, never by whether two intervals "
-    "overlap. How each verdict is reached, and the margin that \"only marginally\" allows: "
-    "`dimreturn.analysis.findings`; the seeds each open finding would need are tabled on the "
-    "[Budgets](budgets.ipynb) page.")
+    "*{holds}*, *{fails}*, *{unsettled}* (the 95 % interval is too wide, or the grid too short, to tell; the "
+    "finding then says what would settle it: the seeds per run that the measured spread between seeds implies, or "
+    "the horizons the grid lacks) or *{unmeasured}* (no run of this build tests it). A comparison of two runs is "
+    "decided by the interval of their difference, never by whether two intervals overlap. How each verdict is "
+    "reached, and the margin that \"only marginally\" allows: `dimreturn.analysis.findings`; the seeds each open "
+    "finding would need are tabled on the [Budgets](budgets.ipynb) page.")
 
 
 def beyond(part: str, agent: str) -> str:
@@ -92,10 +91,17 @@ def beyond(part: str, agent: str) -> str:
         raise ValueError(f"part = {part!r} is not allowed; allowed: {', '.join(_BEYOND)}")
     if agent not in _PAPER_SATURATION:
         raise ValueError(f"agent = {agent!r} is not allowed; allowed: {', '.join(_PAPER_SATURATION)}")
-    return _BEYOND[part].format(baseline=agent.upper(), paper=_PAPER_SATURATION[agent],
+    from dimreturn.analysis.beyond import PAPER_PEAK
+
+    return _BEYOND[part].format(baseline=agent.upper(), paper=_PAPER_SATURATION[agent].format(peak=PAPER_PEAK),
                                 model_flops=_MODEL_FLOPS["dqn" if agent == "dqn" else "continuous"])
 
 
-def findings(found: Mapping[str, "_findings.Finding"]) -> str:
-    """A page's findings section: how to read it (:data:`FINDINGS`), then one bullet per finding."""
-    return FINDINGS + "\n\n" + _findings.summary(found)
+def findings(found: Mapping[str, object]) -> str:
+    """A page's findings section: how to read it, then one bullet per finding
+    (:func:`dimreturn.analysis.findings.summary` of ``found``, name -> ``Finding``)."""
+    from dimreturn.analysis import findings as f
+    from dimreturn.analysis.labels import FAILS, HOLDS, UNMEASURED, UNSETTLED
+
+    intro = _FINDINGS.format(holds=HOLDS, fails=FAILS, unsettled=UNSETTLED, unmeasured=UNMEASURED)
+    return intro + "\n\n" + f.summary(found)
