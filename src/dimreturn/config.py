@@ -259,8 +259,11 @@ class Probes:
 
     @classmethod
     def for_budget(cls, budget: str) -> "Probes":
-        if budget == "smoke":  # every = 2: the first of its two checkpoints skips the probes, the last has them
-            return cls(samples=4, particles=4, mc_horizon=8, horizons=(0, 1, 3), gradient_batches=1, fit_steps=4,
+        # smoke: every = 2, so the first of its two checkpoints skips the probes and the last has them;
+        # H = 0 and one multi-step H, as every smoke grid (each H is a rollout of its own in the
+        # program: H = 1 added 85 % to its compile)
+        if budget == "smoke":
+            return cls(samples=4, particles=4, mc_horizon=8, horizons=(0, 3), gradient_batches=1, fit_steps=4,
                        chunk=4, every=2, micro_batch=8)
         if budget == "quick":  # 10 of the 50 checkpoints (book/measured/costs.md: the probes' cost)
             # micro_batch: back-propagating 256 Hopper states through 30 positional steps at once
