@@ -244,3 +244,18 @@ def test_the_books_findings_from_what_is_stored_and_what_would_settle_them():
     assert list(table.columns) == ["page", "finding", "seeds_now", "seeds_needed", "what_would_settle_it"]
     needed = table["seeds_needed"].dropna().tolist()
     assert needed == sorted(needed) and all(table["what_would_settle_it"].str.len() > 0)
+
+
+def test_each_finding_names_the_envs_its_verdict_rests_on():
+    t = syn.learning_curves(envs=("inverted_pendulum", "hopper"),
+                            methods=("sac-ce-oracle", "sac-ce-ensemble", "sac-retrace"), horizons=(0, 1, 3), seeds=3,
+                            num_evals=6, diverge=False)
+    t = t[~((t.env == "hopper") & (t.method == "sac-ce-ensemble"))]  # Hopper runs no CE (NN)
+    found = findings.continuous(t, beyond.saturating_horizon(t, ag.present_methods(t, "sac")), "sac")
+    assert found["Horizon, Retrace"].envs == ("inverted_pendulum", "hopper")
+    assert found["Horizon, CE (NN)"].envs == ("inverted_pendulum",)
+    assert found["Model accuracy, CE"].envs == ("inverted_pendulum",)  # where both the oracle and NN ran
+    assert found["Retrace against CE (NN)"].envs == ("inverted_pendulum",)
+    assert "*Envs:* InvertedPendulum, Hopper." in found["Horizon, Retrace"].markdown()
+    assert found["Horizon, AE"].verdict == UNMEASURED and found["Horizon, AE"].envs == ()
+    assert "*Envs:*" not in found["Horizon, AE"].markdown()

@@ -685,7 +685,7 @@ def learning_speed(table: pd.DataFrame, methods: Sequence[str] | None = None, *,
                              target=target, never=never_reached)
 
 
-GAP_COLUMNS = ["horizon", "estimate", "lo", "hi", "paper", "spread", "components", "n_envs", "n_seeds"]
+GAP_COLUMNS = ["horizon", "estimate", "lo", "hi", "paper", "spread", "components", "n_envs", "n_seeds", "envs"]
 
 
 def _gap_row(horizon: int, x: Sequence[RunCurves], y: Sequence[RunCurves], budget, across, confidence) -> dict:
@@ -695,7 +695,7 @@ def _gap_row(horizon: int, x: Sequence[RunCurves], y: Sequence[RunCurves], budge
     paper = [fn(_final(_per_env(_stack(list(runs), budget)[0]), None, None)) for runs in (x, y)]
     return dict(horizon=int(horizon), estimate=d.estimate, lo=d.lo, hi=d.hi, paper=float(paper[0] - paper[1]),
                 spread=d.spread, components=d.components, n_envs=len(x),
-                n_seeds=min(x[0].values.shape[0], y[0].values.shape[0]))
+                n_seeds=min(x[0].values.shape[0], y[0].values.shape[0]), envs=tuple(rc.env for rc in x))
 
 
 def final_performance_gap(table: pd.DataFrame, oracle: str, ensemble: str, *, confidence: float = 0.95,
@@ -708,11 +708,12 @@ def final_performance_gap(table: pd.DataFrame, oracle: str, ensemble: str, *, co
     (:func:`dimreturn.analysis.intervals.difference`, the two runs' seeds independent), and
     ``paper``, the difference of the paper's statistic (max over training of the IQM, ``across``
     envs; a point estimate). ``spread`` and ``components`` are the difference's between-seed
-    spread for :func:`dimreturn.analysis.intervals.seeds_needed`. With ``other``, ``ensemble``'s
-    runs come from that table (e.g. the particle runs against the one-particle runs of the same
-    method), each normalized by its own table's baseline.
+    spread for :func:`dimreturn.analysis.intervals.seeds_needed`; ``envs`` the envs both ran at
+    that H (a tuple). With ``other``, ``ensemble``'s runs come from that table (e.g. the particle
+    runs against the one-particle runs of the same method), each normalized by its own table's
+    baseline.
 
-    Columns: horizon, estimate, lo, hi, paper, spread, components, n_envs, n_seeds."""
+    Columns: horizon, estimate, lo, hi, paper, spread, components, n_envs, n_seeds, envs."""
     check_rule(diverged, ("zero", "last"))
     kw = dict(metric=metric, normalized=True, baseline=baseline, diverged=diverged, envs=envs)
     first = run_curves(table, [oracle], **kw)

@@ -55,6 +55,7 @@ class Finding:
     settle: str = ""
     seeds: int | None = None
     seeds_now: int | None = None
+    envs: tuple[str, ...] = ()  # the envs whose runs the verdict rests on
 
     def __post_init__(self):
         if self.verdict not in VERDICTS:
@@ -62,7 +63,19 @@ class Finding:
 
     def markdown(self) -> str:
         text = f"**The paper:** {self.claim} **This run:** {self.verdict}. {self.evidence}"
+        if self.envs:
+            text += f" *Envs:* {', '.join(env_label(e) for e in self.envs)}."
         return text + (f" *What would settle it:* {self.settle}" if self.verdict == UNSETTLED and self.settle else "")
+
+
+def _envs(values) -> tuple[str, ...]:
+    """The env names of ``values`` (names, or tuples of names), in order, once each, 'all' left out."""
+    out: dict[str, None] = {}
+    for v in values:
+        for e in (v if isinstance(v, (tuple, list)) else (v,)):
+            if e != "all":
+                out[e] = None
+    return tuple(out)
 
 
 def _ci(estimate: float, lo: float, hi: float) -> str:
@@ -135,7 +148,8 @@ def stops_with_horizon(saturation: pd.DataFrame, method: str, claim: str) -> Fin
     settle = (f"not more seeds but a longer grid: the return still rises at the longest H ({', '.join(short)}), "
               f"so only horizons past H = {PAPER_PEAK} can show where it stops." if short else "")
     seeds_now = int(rows["n_seeds"].min()) if "n_seeds" in rows else None
-    return Finding(claim, verdict, f"{label} — " + "; ".join(parts) + "." + why, settle, None, seeds_now)
+    return Finding(claim, verdict, f"{label} — " + "; ".join(parts) + "." + why, settle, None, seeds_now,
+                   _envs(per_env["env"]))
 
 
 # ----- F2: oracle against ensemble at equal H; F3: Retrace against CE (NN) ------------------------
@@ -170,7 +184,7 @@ def model_accuracy(gap: pd.DataFrame, kind: str = "CE", margin: float = MARGIN) 
     verdicts, text, unsettled = _gap_verdicts(gap, lambda r: r.hi <= margin, lambda r: r.lo > margin, [margin])
     seeds, settle = _settled_by(unsettled)
     return Finding(claim, _combine(verdicts), f"Oracle minus NN, {_GAP_HOW} {num(margin)}: {text}.", settle, seeds,
-                   int(gap["n_seeds"].min()))
+                   int(gap["n_seeds"].min()), _envs(gap.get("envs", ())))
 
 
 def retrace_matches_model(gap: pd.DataFrame, seconds: Mapping[int, tuple[float, float]] | None = None,
@@ -194,7 +208,7 @@ def retrace_matches_model(gap: pd.DataFrame, seconds: Mapping[int, tuple[float, 
             cost += f" {what}, CE (NN) over Retrace: " + ", ".join(ratios) + "."
     seeds, settle = _settled_by(unsettled)
     return Finding(claim, _combine(verdicts), f"Retrace minus CE (NN), {_GAP_HOW} {num(margin)}: {text}.{cost}",
-                   settle, seeds, int(gap["n_seeds"].min()))
+                   settle, seeds, int(gap["n_seeds"].min()), _envs(gap.get("envs", ())))
 
 
 # ----- growth with H: the interval of a ratio ------------------------------------------------------
@@ -233,7 +247,8 @@ def target_variance_grows(targets: pd.DataFrame) -> Finding:
         if verdicts[-1] == UNSETTLED:
             unsettled.append((place, *_ratio_settle(interval, ratio.size, "checkpoints")))
     _, settle = _settled_by(unsettled)
-    return Finding(claim, _combine(verdicts), "; ".join(parts) + ".", settle)
+    envs = _envs(expanded["env"]) if "env" in expanded else ()
+    return Finding(claim, _combine(verdicts), "; ".join(parts) + ".", settle, envs=envs)
 
 
 def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, claim: str | None = None) -> Finding:
@@ -249,12 +264,13 @@ def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, cl
     fam = ag.with_baseline(curves, [method]) if len(curves) else curves
     if fam.empty or col not in fam or fam.loc[fam["horizon"] > 0, col].notna().sum() == 0:
         return Finding(claim, UNMEASURED, f"No {method_label(method)} run with {kind}-gradient statistics here.")
-    verdicts, parts, unsettled = [], [], []
+    verdicts, parts, unsettled, envs = [], [], [], []
     for env, d in fam.groupby("env", sort=False):
         peaks = d.groupby(["horizon", "seed"])[col].max().dropna()
         hs = sorted(peaks.index.get_level_values("horizon").unique())
         if len(hs) < 2:
             continue
+        envs.append(env)
         h0, h1 = hs[0], hs[-1]
         x, y = peaks.loc[h1].to_numpy(float), peaks.loc[h0].to_numpy(float)
         if (x <= 0).any() or (y <= 0).any():  # a seed that measured no gradient: no ratio on the log scale
@@ -277,7 +293,7 @@ def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, cl
         return Finding(claim, UNMEASURED, f"{method_label(method)} ran at one horizon only.")
     seeds, settle = _settled_by(unsettled)
     return Finding(claim, _combine(verdicts), "; ".join(parts) + ".", settle, seeds,
-                   int(fam.groupby(["env", "horizon"])["seed"].nunique().min()))
+                   int(fam.groupby(["env", "horizon"])["seed"].nunique().min()), tuple(envs))
 
 
 # ----- several verdicts as one ------------------------------------------------------------------
@@ -292,7 +308,7 @@ def all_of(claim: str, findings: Mapping[str, Finding]) -> Finding:
     seeds, settle = _settled_by(unsettled)
     now = [f.seeds_now for f in present.values() if f.seeds_now is not None]
     return Finding(claim, _combine(f.verdict for f in present.values()), evidence, settle, seeds,
-                   min(now) if now else None)
+                   min(now) if now else None, _envs(f.envs for f in present.values()))
 
 
 def summary(findings: Mapping[str, Finding]) -> str:
@@ -405,7 +421,7 @@ def particles_same_return(gap: pd.DataFrame, margin: float = MARGIN) -> Finding:
         unsettled += [(f"{label} {where}", n, sentence) for where, n, sentence in open_]
     seeds, settle = _settled_by(unsettled)
     return Finding(claim, _combine(verdicts), f"Particles minus one particle, {_GAP_HOW} ±{num(margin)}: "
-                   + "; ".join(parts) + ".", settle, seeds, int(gap["n_seeds"].min()))
+                   + "; ".join(parts) + ".", settle, seeds, int(gap["n_seeds"].min()), _envs(gap.get("envs", ())))
 
 
 def ddpg_and_particles(ddpg_saturation: pd.DataFrame, particle_gap: pd.DataFrame) -> dict[str, Finding]:
