@@ -82,3 +82,22 @@ def test_the_gradient_figure_draws_the_probe_against_h_per_model():
     np.testing.assert_allclose(lines["oracle"].get_ydata(), [1.0 + 1.25, 2.0 + 1.25, 4.0 + 1.25])
     np.testing.assert_allclose(lines["learned model (NN)"].get_ydata(), [1.0 + 1.25, 20.0 + 1.25, 40.0 + 1.25])
     assert panel.get_yscale() == "log" and list(panel.get_xticks()) == [0, 1, 3]
+
+
+def test_the_probes_give_the_actor_gradient_finding_a_verdict_of_their_own():
+    """F5 from the probes alone: where the probed std is 4^H times a seed's own scale, it grows
+    ×64 from H = 0 to 3 on both envs and the finding holds there; where it falls with H it does
+    not hold; the AE runs' own finding has nothing to measure."""
+    from dimreturn.analysis import findings
+
+    grads = tidy.probe_runs(pd.concat([probed_run("hopper"), probed_run("halfcheetah")], ignore_index=True),
+                            "actor_grad_std")
+    none = grads.iloc[:0]
+    growing = grads.assign(actor_grad_std=4.0 ** grads["horizon"] * (1 + 0.05 * grads["seed"]))
+    found = findings.gradients(none, none, probes=growing)
+    probed = found["Actor gradients, SAC-AE, probes"]
+    assert probed.verdict == findings.HOLDS, probed.evidence
+    assert probed.envs == ("hopper", "halfcheetah")
+    assert found["Actor gradients, SAC-AE"].verdict == findings.UNMEASURED
+    falling = grads.assign(actor_grad_std=0.5 ** grads["horizon"] * (1 + 0.05 * grads["seed"]))
+    assert findings.gradients(none, none, probes=falling)["Actor gradients, SAC-AE, probes"].verdict == findings.FAILS

@@ -431,13 +431,19 @@ def ddpg_and_particles(ddpg_saturation: pd.DataFrame, particle_gap: pd.DataFrame
             "Particles": particles_same_return(particle_gap)}
 
 
-def gradients(sac: pd.DataFrame, ddpg: pd.DataFrame) -> dict[str, Finding]:
-    """Section 5: the actor gradients' std grows with H under actor expansion, for SAC and DDPG."""
+def gradients(sac: pd.DataFrame, ddpg: pd.DataFrame, probes: pd.DataFrame | None = None) -> dict[str, Finding]:
+    """Section 5: the actor gradients' std grows with H under actor expansion, for SAC and DDPG,
+    from the AE runs' own logs; and, with ``probes`` (the pseudo-runs of
+    :func:`dimreturn.analysis.tidy.probe_runs` for ``actor_grad_std``), from the probes at the
+    checkpoints of plain SAC runs, each seed's peak over its probed checkpoints."""
     out = {}
-    for agent, table in (("sac", sac), ("ddpg", ddpg)):
+    tables = [(agent.upper() + "-AE", agent, table) for agent, table in (("sac", sac), ("ddpg", ddpg))]
+    if probes is not None:
+        tables.append(("SAC-AE, probes", "sac", probes))
+    for name, agent, table in tables:
         methods = (f"{agent}-ae-oracle", f"{agent}-ae-ensemble")
         per = {method_label(m): gradients_grow(table, m, "actor", claim=CLAIMS["ae_gradients"]) for m in methods}
-        out[f"Actor gradients, {agent.upper()}-AE"] = all_of(CLAIMS["ae_gradients"], per)
+        out[f"Actor gradients, {name}"] = all_of(CLAIMS["ae_gradients"], per)
     return out
 
 
@@ -468,7 +474,8 @@ def of_the_book(runs: Callable[[str], pd.DataFrame], timing: pd.DataFrame | None
         "discrete": discrete(saturation(dqn, "dqn")),
         "target_variance": ddpg_and_particles(saturation(ddpg, "ddpg"),
                                               ag.particle_gaps(particles, sac, methods, envs=shared)),
-        "gradients": gradients(*(grads[grads["agent"] == a] if len(grads) else grads for a in ("sac", "ddpg"))),
+        "gradients": gradients(*(grads[grads["agent"] == a] if len(grads) else grads for a in ("sac", "ddpg")),
+                               probes=tidy.probe_runs(runs("probes"), "actor_grad_std")),
         "discount": discount(disc, ["sac-ce-oracle", "sac-retrace"]) if len(disc) else {},
         "target_distributions": {"Target variance": target_variance_grows(
             tidy.target_table(targets) if len(targets) else pd.DataFrame(columns=["horizon"]))},
