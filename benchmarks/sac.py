@@ -518,20 +518,63 @@ def markdown(mode: str, r: dict) -> str:
         for s_, v in r["seeds"].items():
             lines.append(f"| {s_} seed(s) in one program: compile / run s | {v['compile_s']:.1f} / {v['run_s']:.1f} | |")
         return "\n".join(lines) + "\n"
-    lines = ["| env (budget, transitions, seeds) | ours SAC H=0 | ours SAC-CE-oracle H=3 | brax SAC |",
-             "|---|---|---|---|"]
+    from dimreturn.analysis.intervals import difference
+    from dimreturn.analysis.labels import ci
+
+    lines = ["| env (budget, transitions, seeds) | ours SAC H=0 | ours SAC-CE-oracle H=3 | brax SAC "
+             "| ours SAC − brax SAC |", "|---|---|---|---|---|"]
     runs = []
     for env, v in r["learning"].items():
         res = v["results"]
+        ce = res.get("sac-ce-oracle-h3")  # not run on the locomotion tasks: their CE runs are the campaign's
+        d = difference(res["sac"]["finals"], res["brax-sac"]["finals"])
         lines.append(f"| {env} ({v['budget']}, {v['transitions']}, {v['seeds']}) | "
-                     f"{res['sac']['final_iqm']:.1f} | {res['sac-ce-oracle-h3']['final_iqm']:.1f} | "
-                     f"{res['brax-sac']['final_iqm']:.1f} |")
+                     f"{res['sac']['final_iqm']:.1f} | {'campaign' if ce is None else format(ce['final_iqm'], '.1f')} | "
+                     f"{res['brax-sac']['final_iqm']:.1f} | {d.estimate:.1f} ({ci(d.lo, d.hi)}) |")
         m = v["machine"]
         runs.append(f"- {env}: `{v.get('command', 'python benchmarks/sac.py learning')}`"
                     f"{', ' + v['date'] if 'date' in v else ''}; {m['cpu']} ({m['cores']} cores), {m['device']}, "
                     f"load before {m['load_before']:.1f}{_code(m)}; CE with {v.get('particles', 1)} particle(s) per target.")
-    return ("\n".join(lines) + "\n\nFinal IQM eval return over seeds (maximum 1000 for both envs).\n\n"
-            + "\n".join(runs) + "\n")
+    return ("\n".join(lines) + "\n\nFinal IQM eval return over seeds (at most 1000 on InvertedPendulum and Cartpole "
+            "swing-up; the locomotion tasks have no maximum); the last column is the difference of the two IQMs with "
+            "the 95 % interval of Yuen's two-sample trimmed t-test over the seeds' final returns "
+            "(`dimreturn.analysis.intervals.difference`). 'campaign': the locomotion tasks' CE runs are the "
+            "campaign's records, on the continuous page.\n\n" + "\n".join(runs) + "\n")
+
+
+def learning_figure(r: dict, path: Path) -> list[str]:
+    """Ours (SAC H = 0, mean over seeds) against brax's SAC trainer (each seed, and their mean on
+    the union of their evaluation points) per env whose row has brax's curves: eval return
+    against collected transitions. Saved as ``path`` (PNG); returns the envs drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    envs = [env for env, v in r["learning"].items() if v["results"]["brax-sac"].get("curves")]
+    if not envs:
+        return []
+    fig, axes = plt.subplots(1, len(envs), figsize=(3.6 * len(envs), 2.8), squeeze=False, layout="constrained")
+    for ax, env in zip(axes[0], envs):
+        res = r["learning"][env]["results"]
+        ours = sorted((int(k), v) for k, v in res["sac"]["curve"].items())
+        ax.plot([k for k, _ in ours], [v for _, v in ours], color="#0072B2", lw=1.6,
+                label=f"ours SAC (mean of {r['learning'][env]['seeds']} seeds)")
+        curves = [np.array(c, dtype=float) for c in res["brax-sac"]["curves"] if c]
+        for i, c in enumerate(curves):
+            ax.plot(c[:, 0], c[:, 1], color="#D55E00", lw=0.7, alpha=0.5, label="brax SAC, each seed" if i == 0 else None)
+        grid = np.unique(np.concatenate([c[:, 0] for c in curves]))
+        ax.plot(grid, np.mean([np.interp(grid, c[:, 0], c[:, 1]) for c in curves], axis=0), color="#D55E00", lw=1.6,
+                label="brax SAC, mean")
+        ax.set_title(env)
+        ax.set_xlabel("collected transitions")
+        ax.set_ylabel("eval return")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7, loc="best")
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return envs
 
 
 def main(argv=None) -> int:
@@ -545,16 +588,23 @@ def main(argv=None) -> int:
     p.add_argument("--expansion-repeats", type=int, default=3, help="speed: whole CE-oracle and Retrace H=5 runs")
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--envs", nargs="*")
+    p.add_argument("--render", action="store_true",
+                   help="write the tables (and the learning figure) from the stored JSON; run nothing")
     args = p.parse_args(argv)
-    if args.mode == "turns":
+    if args.render:
+        result = json.loads((RESULTS / f"sac_{args.mode}.json").read_text())
+    elif args.mode == "turns":
         result = dict(machine=machine(), turns=taking_turns(args.peer_python, args.rounds or 21))
     elif args.mode == "costs":
         result = costs(args.transitions, args.rounds or 7)
     else:
         result = speed(args) if args.mode == "speed" else learning(args)
     RESULTS.mkdir(exist_ok=True)
-    result = merged(args.mode, result)
-    (RESULTS / f"sac_{args.mode}.json").write_text(json.dumps(result, indent=1, default=str))
+    if not args.render:
+        result = merged(args.mode, result)
+        (RESULTS / f"sac_{args.mode}.json").write_text(json.dumps(result, indent=1, default=str))
+    if args.mode == "learning":
+        learning_figure(result, RESULTS / "sac_learning.png")
     md = markdown(args.mode, result)
     (RESULTS / f"sac_{args.mode}.md").write_text(md)
     print(md)
