@@ -182,3 +182,26 @@ def test_the_measured_tables_are_package_data_found_without_a_checkout(monkeypat
     assert "measured/*.json" in declared["tool"]["setuptools"]["package-data"]["dimreturn"]
     monkeypatch.setenv("DIMRETURN_COSTS", "/elsewhere/costs.json")
     assert costs.default_table_path() == Path("/elsewhere/costs.json")
+
+
+def test_the_check_against_whole_runs_reads_the_campaigns_records_too(monkeypatch):
+    """A campaign cell's record (not in the book's grids yet) is a whole run the estimates are
+    checked against, as the grids' records are."""
+    from dimreturn.campaign import grids, store
+
+    cell = grids.campaign_configs("quick")[0]
+    kept = costs.budget_configs("quick")[0]
+
+    class Held:  # a store that holds exactly these two records
+        def __init__(self, root):
+            self.root = root
+
+        def has(self, c):
+            return c.key in (cell.key, kept.key)
+
+        def provenance(self, c):
+            return {"compile_s": 10.0, "run_s": 100.0 if c.key == cell.key else 50.0}
+
+    monkeypatch.setattr(store, "Store", Held)
+    runs = {c.key: (compile_s, run_s) for c, compile_s, run_s in costs.stored_runs("anywhere", "quick")}
+    assert runs == {kept.key: (10.0, 50.0), cell.key: (10.0, 100.0)}

@@ -441,12 +441,14 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
 
 
 def stored_runs(results: str | os.PathLike, budget: str) -> list[tuple[Config, float, float]]:
-    """``(config, compile_s, run_s)`` of every valid record of ``budget`` in a results store."""
+    """``(config, compile_s, run_s)`` of every valid record of ``budget`` in a results store: the
+    book's grids, then the campaign's cells not in them yet."""
+    from dimreturn.campaign.grids import campaign_configs
     from dimreturn.campaign.store import Store
 
     store = Store(results)
     runs = []
-    for c in budget_configs(budget):
+    for c in budget_configs(budget) + campaign_configs(budget):
         if store.has(c):
             prov = store.provenance(c)
             runs.append((c, float(prov["compile_s"]), float(prov["run_s"])))
