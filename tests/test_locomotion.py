@@ -70,14 +70,17 @@ def test_the_system_carries_the_authors_definition(name):
     np.testing.assert_allclose(sys.geom_friction[:, 0], task.friction, rtol=1e-6)
     assert float(sys.vel_damping) == pytest.approx(task.vel_damping)
     assert float(sys.ang_damping) == pytest.approx(task.ang_damping)
-    # Every body collides with the floor and with nothing else (the authors' collide_include),
-    # by MuJoCo's rule: geoms i, j collide if contype_i & conaffinity_j or contype_j & conaffinity_i.
+    # Every body collides with the floor and with nothing else (the authors' collide_include), but
+    # the geoms the task keeps off it (HalfCheetah's head), by MuJoCo's rule: geoms i, j collide if
+    # contype_i & conaffinity_j or contype_j & conaffinity_i.
     contype, conaffinity = np.asarray(sys.geom_contype), np.asarray(sys.geom_conaffinity)
     n = len(contype)
     pairs = {(i, j) for i in range(n) for j in range(i + 1, n)
              if (contype[i] & conaffinity[j]) or (contype[j] & conaffinity[i])}
     floor = int(np.flatnonzero(np.asarray(sys.geom_type) == 0)[0])  # mjGEOM_PLANE
-    assert pairs == {tuple(sorted((floor, g))) for g in range(n) if g != floor}
+    off = {g for g in range(n) if sys.mj_model.geom(g).name in task.floorless}
+    assert len(off) == len(task.floorless)
+    assert pairs == {tuple(sorted((floor, g))) for g in range(n) if g != floor and g not in off}
 
 
 @pytest.mark.parametrize("name", list(TASKS))
@@ -139,3 +142,30 @@ def test_torque_sign_is_the_authors(name):
     step = compile_fast(brax_env.pipeline_step, first, control)
     np.testing.assert_allclose(step(first, control).q, after.q[0], rtol=0, atol=1e-6)
     assert np.abs(np.asarray(step(first, -control).q) - after.q[0]).max() > 1e-4
+
+
+def _top_speed(name: str, batch: int = 4, steps: int = 400) -> float:
+    """The largest body speed (m/s) along ``batch`` random-action episodes of ``steps`` simulator
+    steps from reset, never reset again (HalfCheetah has no termination)."""
+    brax_env = envs.make(name).brax_env
+
+    def run(key):
+        state = jax.vmap(brax_env.reset)(jax.random.split(key, batch))
+
+        def body(state, key):
+            action = jax.random.uniform(key, (batch, brax_env.action_size), minval=-1, maxval=1)
+            state = jax.vmap(brax_env.step)(state, action)
+            return state, jnp.max(jnp.linalg.norm(state.pipeline_state.xd.vel, axis=-1))
+
+        return jnp.max(jax.lax.scan(body, state, jax.random.split(key, steps))[1])
+
+    return float(compile_fast(run, jax.random.PRNGKey(0))(jax.random.PRNGKey(11)))
+
+
+def test_a_random_halfcheetah_stays_physically_sane():
+    """Under a random policy no body of HalfCheetah moves faster than 20 m/s (Brax 0.14's own
+    HalfCheetah stays under 8). With both of the torso's capsules against the floor, as the authors'
+    config has them, `positional` throws the torso to 45 m/s and a body passes 20 m/s in about 10 %
+    of steps: the task keeps the head's capsule off the floor (``Task.floorless``)."""
+    assert TASKS["halfcheetah"].floorless == ("head",)
+    assert _top_speed("halfcheetah") < 20.0

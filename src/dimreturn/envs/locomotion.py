@@ -46,6 +46,7 @@ class Task:
     ctrl_cost: float  # reward -= ctrl_cost * |a|^2
     torque_sign: float  # the authors' Hopper and Walker2d apply -action ("reverse torque")
     observe_angular_velocity: bool  # HalfCheetah's observation has the torso's angular velocity
+    floorless: tuple[str, ...] = ()  # geoms kept off the floor, against the authors' config (deviations())
 
 
 _HOPPER_MASSES = (3.6651914, 4.0578904, 2.7813568, 5.3155746)
@@ -70,7 +71,8 @@ TASKS: dict[str, Task] = {
                  0.024391336366534233, 0.014954624697566032, 0.006711110472679138),
         strength=(120.0, 90.0, 60.0, 120.0, 60.0, 30.0), joint_damping=0.0, friction=0.77459666924,
         vel_damping=0.0, ang_damping=-0.009999999776482582, reset_noise=0.1, healthy_z=None,
-        forward="torso", healthy_reward=0.0, ctrl_cost=0.1, torque_sign=1.0, observe_angular_velocity=True),
+        forward="torso", healthy_reward=0.0, ctrl_cost=0.1, torque_sign=1.0, observe_angular_velocity=True,
+        floorless=("head",)),
 }
 
 BACKENDS = ("positional", "spring", "generalized")
@@ -89,6 +91,10 @@ def deviations(name: str) -> list[str]:
     if name == "halfcheetah":
         common.append("no contact between the two feet (the authors' config has `bfoot`-`ffoot`; "
                       "Brax 0.14's MJCF filter is per geom type, not per pair)")
+        common.append("the head's capsule does not touch the floor (the authors' torso collides with both of "
+                      "its capsules): with both against the floor, `positional`'s contacts throw the torso past "
+                      "45 m/s under a random policy; without the head's, no body passes 20 m/s, as in Brax 0.14's "
+                      "own HalfCheetah (tests/test_locomotion.py)")
     return common
 
 
@@ -101,7 +107,7 @@ def _xml(task: Task) -> str:
         compiler.attrib.pop("settotalmass", None)
     for geom in root.iter("geom"):
         if geom.get("name") != "floor" and geom.get("type") != "plane":
-            geom.set("contype", "1")
+            geom.set("contype", "0" if geom.get("name") in task.floorless else "1")
             geom.set("conaffinity", "0")
         else:
             geom.set("conaffinity", "1")
