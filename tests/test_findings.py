@@ -117,6 +117,29 @@ def test_gradients_that_grow_or_shrink_with_the_horizon():
     assert none.verdict == UNSETTLED and "peak actor-gradient std is 0 at H = 0" in none.evidence
 
 
+def test_gradients_that_overflow_are_the_explosion_not_a_missing_ratio():
+    """A peak std that overflowed float32 (inf, as actor expansion through a learned model can)
+    counts at float32's largest value, a lower bound: every seed overflowing at the longest H
+    holds; some seeds overflowing beside a falling rest is not settled (a lower bound cannot
+    say it falls); a baseline that overflows says nothing."""
+    curves = syn.learning_curves(envs=("inverted_pendulum",), horizons=(0, 1, 5, 10), seeds=6, num_evals=8,
+                                 diverge=False)
+    ae = curves["method"] == "sac-ae-oracle"
+    at = lambda h, seeds=range(6): ae & (curves["horizon"] == h) & curves["seed"].isin(seeds)  # noqa: E731
+    every = findings.gradients_grow(curves.assign(actor_grad_std=curves["actor_grad_std"].where(~at(10), np.inf)),
+                                    "sac-ae-oracle")
+    assert every.verdict == HOLDS and "6 of 6 seeds overflow (inf) at H = 10" in every.evidence
+    falling = curves.assign(actor_grad_std=curves["actor_grad_std"] / np.exp(curves["horizon"] / 2.0))
+    some = falling.assign(actor_grad_std=falling["actor_grad_std"].where(~at(10, [0]), np.inf))
+    assert findings.gradients_grow(falling, "sac-ae-oracle").verdict == FAILS  # the control
+    partly = findings.gradients_grow(some, "sac-ae-oracle")
+    assert partly.verdict == UNSETTLED and "1 of 6 seeds overflow" in partly.evidence
+    base = curves["horizon"] == 0
+    broken = findings.gradients_grow(curves.assign(actor_grad_std=curves["actor_grad_std"].where(~base, np.inf)),
+                                     "sac-ae-oracle")
+    assert broken.verdict == UNSETTLED and "overflows (inf) at H = 0 already" in broken.evidence
+
+
 def saturation(verdicts, all_verdict=None):
     rows = [dict(env=e, method="sac-ce-oracle", horizons="0, 1, 5", best=1, best_estimate=1.1, best_score=1.05,
                  best_lo=1.0, best_hi=1.2, saturating=1, degrades=False, verdict=v, n_seeds=3)

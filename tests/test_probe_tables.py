@@ -84,6 +84,22 @@ def test_the_gradient_figure_draws_the_probe_against_h_per_model():
     assert panel.get_yscale() == "log" and list(panel.get_xticks()) == [0, 1, 3]
 
 
+def test_a_horizon_that_overflowed_is_marked_at_the_top_not_drawn():
+    """Through the ensemble at H = 3 one seed's probe is inf: the ensemble's line ends at H = 1
+    (its mean there as before), a hollow triangle marks H = 3 at the panel's top, and the legend
+    says what it means; the oracle's line is whole."""
+    runs = probed_run("hopper")
+    runs.loc[(runs["seed"] == 1) & (runs["step"] == 300), "probe_actor_grad_std_ensemble_h3"] = np.inf
+    fig = fg.probe_gradients(tidy.probe_runs(runs, "actor_grad_std"))
+    (panel,) = [ax for ax in fig.axes if ax.get_title()]
+    lines = {ln.get_label(): ln for ln in panel.get_lines()}
+    np.testing.assert_allclose(lines["oracle"].get_ydata(), [1.0 + 1.25, 2.0 + 1.25, 4.0 + 1.25])
+    np.testing.assert_allclose(lines["learned model (NN)"].get_ydata(), [1.0 + 1.25, 20.0 + 1.25, np.nan])
+    (marker,) = [ln for ln in panel.get_lines() if ln.get_marker() == "^"]
+    assert list(marker.get_xdata()) == [3] and list(marker.get_ydata()) == [0.97]
+    assert "overflowed (inf) in a seed" in [t.get_text() for t in fig.legends[0].get_texts()]
+
+
 def test_the_probes_give_the_actor_gradient_finding_a_verdict_of_their_own():
     """F5 from the probes alone: where the probed std is 4^H times a seed's own scale, it grows
     ×64 from H = 0 to 3 on both envs and the finding holds there; where it falls with H it does

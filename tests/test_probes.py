@@ -14,6 +14,7 @@ import pytest
 
 from dimreturn.config import Config, ContinuousHyper, Probes
 from dimreturn.envs.base import EnvState
+from dimreturn.rl import replay as rb
 from dimreturn.rl.probes import CheckpointProbes
 from dimreturn.rl.train import Train
 from toy import LinearEnv
@@ -248,3 +249,34 @@ def test_a_smoke_run_with_probes_adds_finite_columns_and_trains_on_the_same_numb
     for col in plain.metrics.columns:
         np.testing.assert_allclose(table[col].to_numpy(), plain.metrics[col].to_numpy(), rtol=1e-5, atol=1e-7,
                                    err_msg=col)
+
+
+class PlanarLinearEnv(LinearEnv):
+    """:class:`LinearEnv` with a fourth observation that every state holds at exactly 0, as
+    planar motion holds three of Hopper's."""
+
+    def __init__(self):
+        super().__init__(dim=4, limit=float("inf"))
+        self.A = self.A.at[-1, :].set(0.0).at[:, -1].set(0.0)
+        self.B = self.B.at[-1, :].set(0.0)
+
+    def reset(self, key):
+        state = super().reset(key)
+        s = state.sim.at[-1].set(0.0)
+        return state.replace(sim=s, obs=s)
+
+
+def test_a_dimension_the_data_holds_constant_leaves_the_ensembles_gradient_the_size_of_the_oracles():
+    """Actor expansion through the fitted ensemble on a system with a constant observation: the
+    ensemble's draw in that dimension is its noise, not 0, and the agent's normaliser must not
+    blow it up (it did, by its 1e-6 floor: 1e4 times the oracle's gradient std at H = 1 on
+    Hopper). The data's constant standardises as 1 (as the model's target scale has it), and the
+    gradient std through the ensemble (4 fit steps) stays within a factor 30 of the oracle's at
+    H = 1 (it was 700 times the oracle's with the floor)."""
+    env = PlanarLinearEnv()
+    tr, rs = _probed_run(env, (0, 1), models=("oracle", "ensemble"))
+    assert float(jnp.abs(rb.fields(rs.replay)["obs"][..., -1]).max()) == 0.0  # the data holds it constant
+    assert float(rs.norm.std[-1]) == pytest.approx(1.0, abs=1e-5)
+    _, got = jax.jit(lambda s: tr.probes.measure(tr.agent, s.probe, s.agent, s.norm, s.replay))(rs)
+    oracle, ensemble = float(got["probe_actor_grad_std_oracle_h1"]), float(got["probe_actor_grad_std_ensemble_h1"])
+    assert oracle > 1e-3 and 1 / 30 < ensemble / oracle < 30, (oracle, ensemble)

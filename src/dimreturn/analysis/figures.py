@@ -583,6 +583,7 @@ def _probe_panels(t: pd.DataFrame, rows, envs, title) -> matplotlib.figure.Figur
     t = t.assign(model=t["model"].where(t["horizon"] > 0, None))
     env_list = _order_envs(t["env"].unique() if envs is None else [e for e in envs if e in set(t["env"])])
     horizons = sorted(int(h) for h in t["horizon"].unique())
+    overflowed = False
     with plt.rc_context(_STYLE):
         fig, axes = plt.subplots(len(rows), len(env_list), squeeze=False, sharex=True,
                                  figsize=(max(3.0, 2.6 * len(env_list)) + 0.6, 0.6 + 1.9 * len(rows)),
@@ -600,9 +601,17 @@ def _probe_panels(t: pd.DataFrame, rows, envs, title) -> matplotlib.figure.Figur
                     line = dm.groupby(["horizon", "seed"])[col].mean().unstack("seed")  # [H, seed]
                     if len(zero):
                         line = pd.concat([zero.to_frame(0).T, line])
+                    # A horizon where a seed's value overflowed (inf) is no point on the axis: a
+                    # hollow triangle at the panel's top marks it, the line stops before it.
+                    over = ~np.isfinite(line).all(axis=1) & line.notna().any(axis=1)
                     hs = line.index.to_numpy(int)
-                    ax.plot(hs, line.mean(axis=1), color=colour, marker=marker, ms=3, label=name)
-                    ax.fill_between(hs, line.min(axis=1), line.max(axis=1), color=colour, alpha=0.18, lw=0)
+                    ax.plot(hs, line.mean(axis=1).where(~over), color=colour, marker=marker, ms=3, label=name)
+                    ax.fill_between(hs, line.min(axis=1).where(~over), line.max(axis=1).where(~over),
+                                    color=colour, alpha=0.18, lw=0)
+                    if over.any():
+                        ax.plot(hs[over.to_numpy()], np.full(int(over.sum()), 0.97), ls="none", marker="^", ms=5,
+                                mfc="none", color=colour, transform=ax.get_xaxis_transform(), clip_on=False)
+                        overflowed = True
                 if log:
                     ax.set_yscale("log")
                 else:
@@ -615,6 +624,9 @@ def _probe_panels(t: pd.DataFrame, rows, envs, title) -> matplotlib.figure.Figur
         for r, (_, label, _) in enumerate(rows):
             axes[r, 0].set_ylabel(label)
         handles = [Line2D([], [], color=cl, marker=mk, ms=3, label=nm) for cl, mk, nm in _MODEL_STYLE.values()]
+        if overflowed:
+            handles.append(Line2D([], [], color="#555555", marker="^", mfc="none", ls="none", ms=5,
+                                  label="overflowed (inf) in a seed"))
         fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), title="model of the expansion",
                    title_fontsize=8)
     return _finish(fig, title)

@@ -38,6 +38,8 @@ from dimreturn.analysis.labels import (FAILS, HOLDS, UNMEASURED, UNSETTLED, VERD
 MARGIN = 0.1
 #: The shortest horizon at which the paper sees actor-expansion gradients grow (HalfCheetah, oracle).
 LONG_HORIZON = 3
+#: float32's largest value: where a gradient std overflowed (inf), the lower bound it counts at.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 #: The horizon the paper's claim puts the saturation at (:data:`dimreturn.analysis.beyond.PAPER_PEAK`).
 PAPER_PEAK = 5
 
@@ -279,11 +281,21 @@ def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, cl
                          "so the ratio is undefined")
             unsettled.append((env_label(env), None, f"runs whose every seed measures a {kind} gradient"))
             continue
-        interval = iv.log_ratio(x, y)
+        if not np.isfinite(y).all():  # the baseline itself overflowed: no ratio says anything
+            verdicts.append(UNSETTLED)
+            parts.append(f"{env_label(env)}: a seed's peak {kind}-gradient std overflows (inf) at H = {h0} already")
+            unsettled.append((env_label(env), None, f"runs whose {kind} gradient stays finite at H = {h0}"))
+            continue
+        # A peak that overflowed float32 (inf: the explosion the claim is about) counts at float32's
+        # largest value, a lower bound of the std it stands for, so the interval is one of a lower bound.
+        over = int((~np.isfinite(x)).sum())
+        interval = iv.log_ratio(np.where(np.isfinite(x), x, FLOAT32_MAX), y)
         short = h1 < LONG_HORIZON
-        verdicts.append(UNSETTLED if short else _grows(interval))
+        verdicts.append(UNSETTLED if short else _grows(interval) if interval.lo > 1 or not over else UNSETTLED)
+        overflow = (f"; {over} of {x.size} seeds overflow (inf) at H = {h1} and count at float32's largest value "
+                    f"({FLOAT32_MAX:.1e}), so this is a lower bound" if over else "")
         parts.append(f"{env_label(env)}: peak {kind}-gradient std at H = {h1} over H = {h0} "
-                     f"(IQM over seeds, log scale) ×{_ci(interval.estimate, interval.lo, interval.hi)}"
+                     f"(IQM over seeds, log scale) ×{_ci(interval.estimate, interval.lo, interval.hi)}{overflow}"
                      + (f" (H = {h1} is shorter than the H = {LONG_HORIZON} the claim needs)" if short else ""))
         if short:
             unsettled.append((env_label(env), None, f"a run at H = {LONG_HORIZON} or longer"))

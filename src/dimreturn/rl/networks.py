@@ -109,9 +109,19 @@ class RunningMoments:
 
     @property
     def std(self) -> jax.Array:
-        """The normaliser's standard deviation: 1 until two rows are in, never below ~1e-6."""
-        var = jnp.where(self.count > 1, self.m2 / jnp.maximum(self.count, 1.0), 1.0)
-        return jnp.sqrt(jnp.maximum(var, 1e-12)) + 1e-6
+        """The normaliser's standard deviation (plus 1e-6): 1 until two rows are in, and 1 for a
+        dimension the rows hold constant, as :attr:`scale` has it.
+
+        A constant dimension (three of Hopper's and Walker2d's observations, which planar motion
+        keeps at exactly 0) standardises to 0 either way on real states. But a learned model's
+        draw there is not 0: with a floor of 1e-6 its noise at the ensemble's log-variance bound
+        (about 7e-3) reached the critic, the policy and the model's own next input as thousands of
+        standard deviations, and actor expansion's gradient through the ensemble was 1e4 times
+        the oracle's at H = 1 and inf from H = 5 on Hopper.
+        """
+        var = self.m2 / jnp.maximum(self.count, 1.0)
+        var = jnp.where((self.count > 1) & (var >= 1e-12), var, 1.0)
+        return jnp.sqrt(var) + 1e-6
 
     @property
     def scale(self) -> jax.Array:
