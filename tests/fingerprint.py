@@ -10,6 +10,9 @@ programs the change left alone are not compiled again)::
     .venv/bin/python tests/fingerprint.py after.json     # on the new code
     .venv/bin/python tests/fingerprint.py --compare before.json after.json
 
+``--envs hopper walker2d`` adds the locomotion tasks' model-free smoke runs, and a compared run
+that differs names its columns (a change meant for the learned model moves only the ensemble's).
+
 Bit-identity holds on one machine and one set of packages (XLA's CPU code differs between
 processors), so both files must come from the same machine.
 """
@@ -39,7 +42,17 @@ def digest(table: pd.DataFrame) -> str:
     return h.hexdigest()
 
 
-def fingerprints() -> dict[str, dict]:
+def locomotion_configs(envs) -> list:
+    """Per env of ``envs`` (the locomotion tasks, which no smoke grid has), at the smoke budget:
+    plain SAC with the smoke probes (oracle and ensemble) and SAC-Retrace at H = 1, the
+    model-free kinds of the campaign's records."""
+    from dimreturn.config import Config, Probes
+
+    return [c for env in envs for c in (Config(env, budget="smoke", probes=Probes.for_budget("smoke")),
+                                        Config(env, budget="smoke", expansion="retrace", horizon=1))]
+
+
+def fingerprints(envs=()) -> dict[str, dict]:
     from tqdm.auto import tqdm
 
     from dimreturn.analysis import appendix_a
@@ -49,13 +62,14 @@ def fingerprints() -> dict[str, dict]:
 
     enable_compilation_cache()  # an unchanged program is read back instead of compiled again
 
-    configs = sorted(budget_configs("smoke"), key=lambda c: c.key)
+    configs = sorted(budget_configs("smoke"), key=lambda c: c.key) + locomotion_configs(envs)
     out = {}
     for config in tqdm(configs, desc="smoke runs"):
         result = Train(config).run(progress=False)
         out[config.key] = {"run": f"{config.method} {config.env} H={config.horizon} P={config.particles} "
-                                  f"gamma={config.gamma}",
+                                  f"gamma={config.gamma}" + (" +probes" if config.probes else ""),
                            "metrics": digest(result.metrics),
+                           "columns": {c: digest(result.metrics[[c]]) for c in result.metrics.columns},
                            "seeds": [[s.seed, s.status, s.terminated_at] for s in result.seeds]}
     identity_of = next(c for c in configs if c.agent == "sac" and c.method == "sac")
     table = appendix_a.on_policy_identity(identity_of, horizons=(1, 3), windows=16)
@@ -68,7 +82,9 @@ def compare(before: Path, after: Path) -> int:
     shared = sorted(set(a) & set(b))
     moved = [k for k in shared if a[k] != b[k]]
     for k in moved:
-        print(f"differs: {k} ({a[k]['run']})")
+        columns = sorted(c for c in set(a[k].get("columns", {})) | set(b[k].get("columns", {}))
+                         if a[k].get("columns", {}).get(c) != b[k].get("columns", {}).get(c))
+        print(f"differs: {k} ({a[k]['run']})" + (f": columns {', '.join(columns)}" if columns else ""))
     for name, only in (("before", set(a) - set(b)), ("after", set(b) - set(a))):
         for k in sorted(only):  # a config added or removed (its key changed): nothing to compare
             print(f"only {name}: {k} ({(a if name == 'before' else b)[k]['run']})")
@@ -80,6 +96,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("paths", nargs="+", type=Path, help="OUT.json, or BEFORE.json AFTER.json with --compare")
     parser.add_argument("--compare", action="store_true")
+    parser.add_argument("--envs", nargs="*", default=[], metavar="ENV",
+                        help="also the locomotion tasks' model-free smoke runs (e.g. hopper walker2d): "
+                             "a few minutes of compile each")
     args = parser.parse_args(argv)
     if args.compare:
         if len(args.paths) != 2:
@@ -87,7 +106,7 @@ def main(argv=None) -> int:
         return compare(*args.paths)
     if len(args.paths) != 1:
         parser.error("give one output file")
-    args.paths[0].write_text(json.dumps(fingerprints(), indent=1, sort_keys=True) + "\n")
+    args.paths[0].write_text(json.dumps(fingerprints(args.envs), indent=1, sort_keys=True) + "\n")
     print(f"wrote {args.paths[0]}")
     return 0
 
