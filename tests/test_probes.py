@@ -272,11 +272,20 @@ def test_a_dimension_the_data_holds_constant_leaves_the_ensembles_gradient_the_s
     blow it up (it did, by its 1e-6 floor: 1e4 times the oracle's gradient std at H = 1 on
     Hopper). The data's constant standardises as 1 (as the model's target scale has it), and the
     gradient std through the ensemble (4 fit steps) stays within a factor 30 of the oracle's at
-    H = 1 (it was 700 times the oracle's with the floor)."""
+    H = 1 (1000 times with the floor of 1e-6)."""
     env = PlanarLinearEnv()
     tr, rs = _probed_run(env, (0, 1), models=("oracle", "ensemble"))
     assert float(jnp.abs(rb.fields(rs.replay)["obs"][..., -1]).max()) == 0.0  # the data holds it constant
     assert float(rs.norm.std[-1]) == pytest.approx(1.0, abs=1e-5)
-    _, got = jax.jit(lambda s: tr.probes.measure(tr.agent, s.probe, s.agent, s.norm, s.replay))(rs)
+
+    @jax.jit
+    def gradient_stds(rs):  # the fit and the gradient probe of CheckpointProbes.measure, without its targets
+        k_fit, k_batch, k_grad = jax.random.split(jax.random.PRNGKey(2), 3)
+        fitted, _ = tr.probes.ensemble.pretrain(rs.probe.ensemble, rs.probe.ensemble_opt, rs.norm, rs.replay, k_fit)
+        batch = CheckpointProbes.sample(rs.probe, rs.replay, k_batch, 8)
+        return tr.probes.actor_gradient_std(tr.agent, rs.agent, {"oracle": None, "ensemble": fitted}, rs.norm,
+                                            batch, k_grad)
+
+    got = gradient_stds(rs)
     oracle, ensemble = float(got["probe_actor_grad_std_oracle_h1"]), float(got["probe_actor_grad_std_ensemble_h1"])
     assert oracle > 1e-3 and 1 / 30 < ensemble / oracle < 30, (oracle, ensemble)
