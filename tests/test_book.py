@@ -78,6 +78,18 @@ def test_no_paragraph_of_prose_is_written_in_two_notebooks():
                 assert seen.setdefault(text, path.name) == path.name, (path.name, seen[text], text[:80])
 
 
+def test_the_probes_prose_reads_when_they_measure_from_the_budgets_config():
+    from dimreturn.config import Probes
+
+    for budget in ("smoke", "quick", "paper"):
+        every, text = Probes.for_budget(budget).every, book.prose.probes(budget)
+        assert f"At the {budget} budget" in text
+        assert (f"every {book.prose._ordinal(every)} checkpoint of a plain run and at its last" in text
+                if every > 1 else "every checkpoint of a plain run" in text)
+    assert [book.prose._ordinal(i) for i in (1, 2, 3, 4, 5, 11, 12, 13, 21, 22, 23)] == \
+        ["1st", "2nd", "3rd", "4th", "5th", "11th", "12th", "13th", "21st", "22nd", "23rd"]
+
+
 @pytest.mark.parametrize("agent", ["sac", "ddpg", "dqn"])
 def test_shared_prose_names_the_agents_baseline_and_refuses_what_it_lacks(agent):
     assert f"the {agent.upper()} baseline's best IQM" in " ".join(book.prose.beyond("profiles", agent).split())

@@ -205,3 +205,19 @@ def test_the_check_against_whole_runs_reads_the_campaigns_records_too(monkeypatc
     monkeypatch.setattr(store, "Store", Held)
     runs = {c.key: (compile_s, run_s) for c, compile_s, run_s in costs.stored_runs("anywhere", "quick")}
     assert runs == {kept.key: (10.0, 50.0), cell.key: (10.0, 100.0)}
+
+
+def test_the_cli_writes_the_page_from_the_table_and_refuses_bad_counts(tmp_path, capsys):
+    """``dimreturn costs report`` writes what :func:`costs.report` makes of the table it is given;
+    ``--jobs 0`` and ``--steps 0`` exit 2 naming the option, before anything is probed."""
+    from dimreturn import cli
+
+    path = tmp_path / "costs.json"
+    CostTable([probe(ce(1), step_s=0.02), probe(ce(5), step_s=0.06)]).save(path)
+    out = tmp_path / "costs.md"
+    assert cli.main(["costs", "report", "--budget", "smoke", "--table", str(path), "--out", str(out)]) == 0
+    assert out.read_text() == costs.report("smoke", CostTable.load(path), None)
+    for option in ("--jobs", "--steps"):
+        with pytest.raises(SystemExit) as exit_:
+            cli.main(["costs", "measure", "--table", str(path), option, "0"])
+        assert exit_.value.code == 2 and f"{option} 0: allowed: an integer >= 1" in capsys.readouterr().err

@@ -186,10 +186,10 @@ def test_the_committed_table_is_what_a_trace_gives_now():
         pytest.skip("the package's measured/flops.json was traced with other package versions (it is not read)")
     for grid, method in (("sac_main", "sac-ce-oracle"), ("dqn_main", "dqn")):
         config = next(c for c in GRIDS[grid].configs("smoke") if c.method == method)
-        assert config.key in table.counts, "regenerate it: python -m dimreturn.campaign.flops --write"
+        assert config.key in table.counts, "regenerate it: python -m dimreturn.cli flops --write"
         fresh = flops.trace_count(config)
         assert dataclasses.replace(table.counts[config.key], trace_s=0.0) == dataclasses.replace(fresh, trace_s=0.0), \
-            "the update's count changed: python -m dimreturn.campaign.flops --write"
+            "the update's count changed: python -m dimreturn.cli flops --write"
         assert flops.flops_per_update(config) == float(fresh.flops)
 
 

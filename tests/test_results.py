@@ -36,10 +36,17 @@ def test_a_committed_record_is_valid_and_current(key):
 
 
 def _full_history() -> bool:
-    """Whether this checkout has the project's whole history (not a release tarball or a shallow clone)."""
-    shallow = subprocess.run(["git", "-C", str(RESULTS.parent), "rev-parse", "--is-shallow-repository"],
-                             capture_output=True, text=True)
-    return shallow.returncode == 0 and shallow.stdout.strip() == "false"
+    """Whether this checkout has the project's whole history: not a release tarball (no git program,
+    or no repository, or another repository's work tree it was unpacked in) nor a shallow clone."""
+    def git(*args):
+        return subprocess.run(["git", "-C", str(RESULTS.parent), *args], capture_output=True, text=True)
+
+    try:
+        top, shallow = git("rev-parse", "--show-toplevel"), git("rev-parse", "--is-shallow-repository")
+    except OSError:  # no git program
+        return False
+    return (top.returncode == 0 and Path(top.stdout.strip()).resolve() == RESULTS.parent.resolve()
+            and shallow.returncode == 0 and shallow.stdout.strip() == "false")
 
 
 @pytest.mark.skipif(not _full_history(), reason="needs the project's git history (a full clone)")

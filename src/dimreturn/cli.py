@@ -1,4 +1,5 @@
-"""``dimreturn`` command line: ``run`` one config, ``sweep`` a named grid, ``book`` the whole book.
+"""``dimreturn`` command line: ``run`` one config, ``sweep`` a named grid, ``book`` the whole book;
+``costs`` and ``flops``, the measured tables the plan reads.
 
 The one entry point: ``python -m dimreturn.book ARGS`` (``make book``) is ``dimreturn book ARGS``. ``sweep`` and
 ``book`` share their options for the results store, the executor and the plan
@@ -426,9 +427,85 @@ def book_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                      log_output=args.log_output, now=now, preamble=said, **plan)
 
 
+def add_costs_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("costs", help="the cost model (dimreturn.campaign.costs): time what the table "
+                              "lacks, or write the Budgets page's tables")
+    p.add_argument("mode", choices=("measure", "report"))
+    p.add_argument("--budget", choices=BUDGET_NAMES, default="quick")
+    p.add_argument("--table", default=None, help="cost table (default: the package's measured/costs.json)")
+    p.add_argument("--out", default="book/measured/costs.md", help="report: the page written (default: "
+                   "book/measured/costs.md)")
+    p.add_argument("--jobs", type=int, default=1, help="probes at a time (measure)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many probes (measure)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="env steps of a timed segment at most (measure; default: SEGMENT_STEPS of the env's "
+                        "family): fewer for programs whose step takes seconds")
+    p.add_argument("--results", default=None, help="results store whose whole runs check the estimates (report)")
+    return p
+
+
+def costs_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from dimreturn.campaign.costs import CostTable, default_table_path, measure_missing, report
+
+    if args.jobs < 1:
+        parser.error(f"--jobs {args.jobs}: allowed: an integer >= 1")
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps {args.steps}: allowed: an integer >= 1")
+    path = Path(args.table) if args.table else default_table_path()
+    if args.mode == "measure":
+        try:
+            measure_missing(args.budget, path, args.jobs, args.limit, steps=args.steps)
+        except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (processes.Interrupted): the probes are stopped
+            print("dimreturn costs: interrupted; the probes that finished are in the table", file=sys.stderr)
+            return getattr(interrupt, "status", 130)
+        return 0
+    text = report(args.budget, CostTable.load(path), args.results)
+    out = Path(args.out)
+    out.write_text(text)
+    print(text)
+    print(f"written: {out}")
+    return 0
+
+
+def add_flops_parser(subparsers) -> argparse.ArgumentParser:
+    from dimreturn.campaign.grids import GRIDS
+
+    p = subparsers.add_parser("flops", help="FLOPs of one update (dimreturn.campaign.flops): a budget's table, "
+                              "or --write the committed one")
+    p.add_argument("--budget", choices=BUDGET_NAMES, action="append", help="budgets (default: smoke; "
+                   "with --write, all)")
+    p.add_argument("--grid", action="append", choices=sorted(GRIDS), help="grids (default: all; with "
+                   "--write, those of dimreturn.campaign.flops.TABLE_GRIDS)")
+    p.add_argument("--write", action="store_true", help="trace into the committed table")
+    p.add_argument("--table", default=None, help="the table's path (default: the package's measured/flops.json)")
+    return p
+
+
+def flops_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """The table of :func:`~dimreturn.campaign.flops.flops_table` for a budget's configs, traced
+    now, printed as Markdown; ``--write``: the configs of ``TABLE_GRIDS`` at every budget traced
+    into the package's ``measured/flops.json``."""
+    del parser
+    from dimreturn.campaign.flops import TABLE_GRIDS, flops_table, write_table
+    from dimreturn.campaign.grids import GRIDS
+
+    t0 = time.perf_counter()
+    if args.write:
+        path = write_table(args.budget or BUDGET_NAMES, args.grid or TABLE_GRIDS, args.table)
+        print(f"written: {path} ({time.perf_counter() - t0:.0f} s)")
+        return 0
+    grids = args.grid or list(GRIDS)
+    configs = [c for b in args.budget or ["smoke"] for g in grids for c in GRIDS[g].configs(b)]
+    table = flops_table(configs, table=False)
+    print(table.drop(columns="key").to_markdown(index=False, floatfmt=".4g"))
+    print(f"\n{len(table)} configs counted in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
 #: Each command: (mount its parser on the subparsers, run it with the parsed arguments and its parser).
 COMMANDS = {"run": (add_run_parser, run_main), "sweep": (add_sweep_parser, sweep_main),
-            "book": (add_book_parser, book_main)}
+            "book": (add_book_parser, book_main), "costs": (add_costs_parser, costs_main),
+            "flops": (add_flops_parser, flops_main)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -26,13 +26,15 @@ def write_synced(path: Path, write: Callable[[IO[bytes]], object]) -> None:
         os.fsync(f.fileno())
 
 
-def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
-    """Replace ``path`` with ``data`` at once: written and synced beside it, then renamed over it."""
+def write_atomic(path: str | os.PathLike, data: bytes | Callable[[IO[bytes]], object]) -> Path:
+    """Replace ``path`` with ``data`` at once: written and synced beside it (as
+    ``.<name>.<pid>.tmp``), then renamed over it; the temporary file never outlives the call.
+    ``data``: the bytes, or ``write(fileobj)`` that writes them (an array archive, say)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        write_synced(tmp, lambda f: f.write(data))
+        write_synced(tmp, data if callable(data) else lambda f: f.write(data))
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -43,8 +45,8 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
 def measured_table(name: str, variable: str) -> Path:
     """``$variable`` if set, else the measured table ``name`` shipped inside the package
     (``dimreturn/measured/``, declared package data: the same path in a checkout, an editable
-    install and an installed wheel). ``python -m dimreturn.campaign.costs measure`` and
-    ``python -m dimreturn.campaign.flops --write`` write there, so a checkout commits what they measured."""
+    install and an installed wheel). ``python -m dimreturn.cli costs measure`` and
+    ``python -m dimreturn.cli flops --write`` write there, so a checkout commits what they measured."""
     if os.environ.get(variable):
         return Path(os.environ[variable])
     return Path(__file__).resolve().parent / "measured" / name

@@ -40,7 +40,7 @@ import pandas as pd
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
-from dimreturn.analysis.labels import FAILS, HOLDS, UNSETTLED, method_label
+from dimreturn.analysis.labels import FAILS, HOLDS, UNSETTLED, ci_cell, method_label
 from dimreturn.config import parse_method
 
 #: Comparisons of :func:`improvement_table`: against H = 0 and against the previous H of the grid.
@@ -150,7 +150,7 @@ def improvement_table(table: pd.DataFrame, methods: Sequence[str] | None = None,
     if not formatted:
         return out
     text = out.assign(method=out["method"].map(method_label),
-                      value=[f"{r.estimate:.2f} ({r.lo:.2f}–{r.hi:.2f})" for r in out.itertuples()])
+                      value=[ci_cell(r.estimate, r.lo, r.hi) for r in out.itertuples()])
     wide = text.pivot_table(index=["method", "comparison"], columns="horizon", values="value", aggfunc="first",
                             sort=False)
     wide.columns.name = "H"

@@ -579,7 +579,7 @@ def _probe_panels(t: pd.DataFrame, rows, envs, title) -> matplotlib.figure.Figur
     replayed states or pairs); the line the mean over seeds, the band their range. H = 0 (no
     model) starts both lines."""
     if t.empty:
-        return unavailable("no run of this build measured the probes (dimreturn.probes)", title)
+        return unavailable("no run of this build measured the probes (dimreturn.rl.probes)", title)
     t = t.assign(model=t["model"].where(t["horizon"] > 0, None))
     env_list = _order_envs(t["env"].unique() if envs is None else [e for e in envs if e in set(t["env"])])
     horizons = sorted(int(h) for h in t["horizon"].unique())

@@ -33,6 +33,7 @@ from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
 from dimreturn.analysis.labels import (FAILS, HOLDS, UNMEASURED, UNSETTLED, VERDICTS,  # noqa: F401  (re-exported)
                                       ci, env_label, method_label, num)
+from dimreturn.config import parse_method
 
 #: What "only marginally" and "matches" allow, in normalized return (the baseline's best IQM is 1).
 MARGIN = 0.1
@@ -402,7 +403,7 @@ def discount(table: pd.DataFrame, methods) -> dict[str, Finding]:
 
     out = {}
     for method in methods:
-        kind = "retrace" if method.endswith("retrace") else "ce"
+        kind = "retrace" if parse_method(method)[1] == "retrace" else "ce"
         per_gamma = {}
         for gamma in sorted(table["gamma"].dropna().unique()):
             sub = table[np.isclose(table["gamma"].astype(float), gamma)]

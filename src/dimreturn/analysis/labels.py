@@ -38,11 +38,11 @@ def method_label(method: str, agent: bool = True) -> str:
     return out
 
 
-def num(x: float | None, digits: int = 3) -> str:
-    """A number in prose: 3 significant digits, 'n/a' for None or NaN."""
+def num(x: float | None, digits: int = 3, signed: bool = False) -> str:
+    """A number in prose: 3 significant digits (with its sign, ``signed``), 'n/a' for None or NaN."""
     if x is None or not np.isfinite(x):
         return "n/a"
-    return f"{x:.{digits}g}"
+    return f"{x:+.{digits}g}" if signed else f"{x:.{digits}g}"
 
 
 def ci(lo: float, hi: float, estimate: float | None = None) -> str:
@@ -50,3 +50,8 @@ def ci(lo: float, hi: float, estimate: float | None = None) -> str:
     to 3.4)'). Every interval of the book is a 95 % one (:mod:`dimreturn.analysis.intervals`)."""
     text = f"95 % CI {num(lo)} to {num(hi)}"
     return text if estimate is None else f"{num(estimate)} ({text})"
+
+
+def ci_cell(estimate: float, lo: float, hi: float) -> str:
+    """An estimate and its 95 % interval in a table cell: '0.52 (0.40–0.63)', two decimals."""
+    return f"{estimate:.2f} ({lo:.2f}–{hi:.2f})"

@@ -63,7 +63,7 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
                       f"({ci(best['gain_lo'], best['gain_hi'])}), {where}")
         else:
             versus = "; no baseline in the table"
-        steps = [f"H={a}→{b}: {float(d.loc[b, 'estimate'] - d.loc[a, 'estimate']):+.3g}"
+        steps = [f"H={a}→{b}: {num(float(d.loc[b, 'estimate'] - d.loc[a, 'estimate']), signed=True)}"
                  for a, b in zip(d.index[:-1], d.index[1:])]
         lines.append(f"**{method_label(method, agent=False)}**: best at H={best_h} with {num(best['estimate'])}; its "
                      f"end-of-training score {num(best['score'])} ({ci(best['score_lo'], best['score_hi'])}){versus}. "

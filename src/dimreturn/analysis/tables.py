@@ -168,13 +168,13 @@ def computation_time_table(records: pd.DataFrame, *, include_compile: bool = Fal
     index = (["device"] if multi_device else []) + ["group", "method"]
     table = r.pivot_table(index=index, columns="horizon", values="seconds", aggfunc="mean")
     order = {g: i for i, g in enumerate(dict.fromkeys(groups.values()))}
-    method_rank = {m: i for i, m in enumerate(TIME_TABLE_METHODS)}
+    method_rank = {parse_method(f"sac-{m}")[1:]: i for i, m in enumerate(TIME_TABLE_METHODS)}  # (expansion, model)
 
     def sort_key(idx):
         if idx.name == "group":
             return idx.map(lambda v: order.get(v, len(order)))
         if idx.name == "method":  # the paper's order: CE, AE, Retrace
-            return idx.map(lambda v: (parse_method(v)[0], method_rank.get(v.split("-", 1)[-1], 99), v))
+            return idx.map(lambda v: (parse_method(v)[0], method_rank.get(parse_method(v)[1:], 99), v))
         return idx
     table = table.sort_index(key=sort_key)
     table.index = table.index.set_levels(

@@ -97,6 +97,22 @@ def beyond(part: str, agent: str) -> str:
                                 model_flops=_MODEL_FLOPS["dqn" if agent == "dqn" else "continuous"])
 
 
+def probes(budget: str) -> str:
+    """When the probes (:class:`dimreturn.config.Probes`) measure at ``budget``, and where the
+    probed runs the figure lacks are listed: the Gradients and Target-variance pages say it."""
+    from dimreturn.config import Probes
+
+    every = Probes.for_budget(budget).every
+    when = "at every checkpoint of a plain run" if every == 1 else \
+        f"at every {_ordinal(every)} checkpoint of a plain run and at its last"
+    return (f"At the {budget} budget the probes measure {when}. The envs probed are those in the figure; the "
+            "[Budgets](budgets.ipynb) page lists the locomotion campaign's probed runs still to be trained.")
+
+
+def _ordinal(n: int) -> str:
+    return f"{n}{'th' if 10 <= n % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(n % 10, 'th')}"
+
+
 def findings(found: Mapping[str, object]) -> str:
     """A page's findings section: how to read it, then one bullet per finding
     (:func:`dimreturn.analysis.findings.summary` of ``found``, name -> ``Finding``)."""

@@ -24,7 +24,7 @@ estimates any config from them:
   probe. Particles are part of the family: they are vmapped too, so their cost is not
   proportional to their number.
 
-``python -m dimreturn.campaign.costs measure --budget quick`` probes what the table lacks (each family's
+``python -m dimreturn.cli costs measure --budget quick`` probes what the table lacks (each family's
 largest horizon, each plain agent); ``report`` writes ``costs.md``: the
 probes, the estimate of every config of the budget, and the estimates checked against the whole
 runs of a results store (their recorded compile and run seconds), with the error.
@@ -32,7 +32,6 @@ runs of a results store (their recorded compile and run seconds), with the error
 
 from __future__ import annotations
 
-import argparse
 import json
 import contextlib
 import dataclasses
@@ -40,7 +39,6 @@ import math
 import os
 import signal
 import statistics
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
@@ -479,8 +477,8 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
     machines = sorted({f"{p.machine.get('cpu')} ({p.machine.get('cores')} cores)" for p in probes})
     codes = sorted({str(p.machine.get("code"))[:7] for p in probes})
     lines = [f"Probes timed on {', '.join(machines)}; code {', '.join(codes)}; "
-             f"`python -m dimreturn.campaign.costs measure --budget {budget}` adds what is missing, "
-             f"`python -m dimreturn.campaign.costs report --budget {budget} --results results` writes this page.", "",
+             f"`python -m dimreturn.cli costs measure --budget {budget}` adds what is missing, "
+             f"`python -m dimreturn.cli costs report --budget {budget} --results results` writes this page.", "",
              "CPU seconds of the probe's process (all its threads): what each piece costs a job with a core "
              "to itself; in brackets the wall-clock seconds, longer where the machine was shared (the load "
              "average before each probe is in costs.json).", "",
@@ -520,41 +518,3 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
                 lines.append(f"| {r['name']} | {r['source']} | {r['compile_est'] + r['run_est']:.0f} "
                              f"| {r['compile'] + r['run']:.0f} | {r['error']:+.0%} | {load} |")
     return "\n".join(lines) + "\n"
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dimreturn.campaign.costs", description=__doc__.splitlines()[0])
-    parser.add_argument("mode", choices=("measure", "report"))
-    parser.add_argument("--budget", choices=BUDGET_NAMES, default="quick")
-    parser.add_argument("--table", default=None, help="cost table (default: the package's measured/costs.json)")
-    parser.add_argument("--out", default="book/measured/costs.md", help="report: the page written (default: "
-                        "book/measured/costs.md)")
-    parser.add_argument("--jobs", type=int, default=1, help="probes at a time (measure)")
-    parser.add_argument("--limit", type=int, default=None, help="at most this many probes (measure)")
-    parser.add_argument("--steps", type=int, default=None,
-                        help="env steps of a timed segment at most (measure; default: SEGMENT_STEPS of the env's "
-                             "family): fewer for programs whose step takes seconds")
-    parser.add_argument("--results", default=None, help="results store whose whole runs check the estimates (report)")
-    args = parser.parse_args(argv)
-    if args.jobs < 1:
-        parser.error(f"--jobs {args.jobs}: allowed: an integer >= 1")
-    if args.steps is not None and args.steps < 1:
-        parser.error(f"--steps {args.steps}: allowed: an integer >= 1")
-    path = Path(args.table) if args.table else default_table_path()
-    if args.mode == "measure":
-        try:
-            measure_missing(args.budget, path, args.jobs, args.limit, steps=args.steps)
-        except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (processes.Interrupted): the probes are stopped
-            print("dimreturn.campaign.costs: interrupted; the probes that finished are in the table", file=sys.stderr)
-            return getattr(interrupt, "status", 130)
-        return 0
-    text = report(args.budget, CostTable.load(path), args.results)
-    out = Path(args.out)
-    out.write_text(text)
-    print(text)
-    print(f"written: {out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

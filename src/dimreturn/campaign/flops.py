@@ -49,7 +49,7 @@ simulator for the oracle, the ensemble for the learned model) are counted apart 
 
 Tracing one config's update takes one to ten seconds (the simulator's step is traced anew for
 every config), so the counts of the figures' grids at every budget are committed in
-``src/dimreturn/measured/flops.json`` (:class:`FlopTable`), made by ``python -m dimreturn.campaign.flops --write``;
+``src/dimreturn/measured/flops.json`` (:class:`FlopTable`), made by ``python -m dimreturn.cli flops --write``;
 :func:`update_count` reads a count there when the table was made with the packages installed
 now, and traces the config otherwise. ``tests/test_flops.py`` compares two of its smoke entries
 (SAC-CE-oracle, DQN) with a fresh trace, which a change of the networks, the targets or the
@@ -58,7 +58,6 @@ simulator fails; regenerate the table after such a change.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -622,35 +621,3 @@ def write_table(budgets: Sequence[str], grids: Sequence[str] = TABLE_GRIDS,
                   f"{u.flops:.4g} FLOPs ({u.model_flops:.3g} in the model), traced in {u.trace_s:.1f} s",
                   file=sys.stderr, flush=True)
     return table.save(path)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dimreturn.campaign.flops --budget smoke [--grid sac_main]``: the table of
-    :func:`flops_table` for a budget's configs, traced now, printed as Markdown; ``--write``:
-    the configs of :data:`TABLE_GRIDS` at every budget traced into the package's ``measured/flops.json``."""
-    from dimreturn.config import BUDGET_NAMES
-    from dimreturn.campaign.grids import GRIDS
-
-    parser = argparse.ArgumentParser(prog="python -m dimreturn.campaign.flops", description=__doc__.splitlines()[0])
-    parser.add_argument("--budget", choices=BUDGET_NAMES, action="append", help="budgets (default: smoke; "
-                        "with --write, all)")
-    parser.add_argument("--grid", action="append", choices=sorted(GRIDS), help="grids (default: all; with "
-                        f"--write, {', '.join(TABLE_GRIDS)})")
-    parser.add_argument("--write", action="store_true", help="trace into the committed table")
-    parser.add_argument("--table", default=None, help="the table's path (default: the package's measured/flops.json)")
-    args = parser.parse_args(argv)
-    t0 = time.perf_counter()
-    if args.write:
-        path = write_table(args.budget or BUDGET_NAMES, args.grid or TABLE_GRIDS, args.table)
-        print(f"written: {path} ({time.perf_counter() - t0:.0f} s)")
-        return 0
-    grids = args.grid or list(GRIDS)
-    configs = [c for b in args.budget or ["smoke"] for g in grids for c in GRIDS[g].configs(b)]
-    table = flops_table(configs, table=False)
-    print(table.drop(columns="key").to_markdown(index=False, floatfmt=".4g"))
-    print(f"\n{len(table)} configs counted in {time.perf_counter() - t0:.0f} s")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -44,7 +44,7 @@ import numpy as np
 import pandas as pd
 
 from dimreturn.config import SCHEMA_VERSION, Config
-from dimreturn.files import fsync_dir, write_synced
+from dimreturn.files import fsync_dir, write_atomic, write_synced
 from dimreturn.rl.records import RunResult, SeedFate
 
 CONFIG_FILE, METRICS_FILE, PROVENANCE_FILE, EXTRAS_FILE = (
@@ -311,11 +311,8 @@ class Store:
         folder = self.root / "failures"
         log = folder / f"{config.key}-{_stamp()}.log"
         body = f"run {config.key} ({config.method}, {config.env}, H={config.horizon})\n{config.to_json()}\n\n{text}"
-        tmp = folder / f".{log.name}.tmp"
         try:
-            folder.mkdir(parents=True, exist_ok=True)
-            write_synced(tmp, lambda f: f.write(body.encode()))
-            os.rename(tmp, log)
+            write_atomic(log, body.encode())
         except OSError:
             return None
         return log

@@ -43,7 +43,6 @@ fingerprint would need code of ours either way.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import json
@@ -58,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from dimreturn.config import Config
-from dimreturn.files import fsync_dir, write_synced
+from dimreturn.files import write_atomic
 
 #: Environment variable naming the checkpoint root; "off" turns checkpointing off.
 ROOT_ENV = "DIMRETURN_CHECKPOINTS"
@@ -229,17 +228,15 @@ class Checkpoint:
                     compile_s=compile_s, run_s=run_s, attempts=attempts,
                     saved=time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()))
         arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
-        tmp = self.where / f".{FILE}.{os.getpid()}.tmp"
-        try:
-            self.where.mkdir(parents=True, exist_ok=True)
-            write_synced(tmp, lambda f: np.savez(f, **arrays))
-            if os.environ.get(PAUSE_ENV):
+
+        def write(f):
+            np.savez(f, **arrays)
+            if os.environ.get(PAUSE_ENV):  # a test's window between the write and the rename
                 time.sleep(float(os.environ[PAUSE_ENV]))
-            os.replace(tmp, self.path)
-            fsync_dir(self.where)
+
+        try:
+            write_atomic(self.path, write)
         except OSError as error:  # a full or failing disk: the run goes on, resumable from the last checkpoint
-            with contextlib.suppress(OSError):
-                tmp.unlink()
             warnings.warn(f"checkpoint {self.path} not written ({error}); the run goes on", stacklevel=2)
         self._last = time.perf_counter()
 
