@@ -80,10 +80,10 @@ def fingerprints(envs=()) -> dict[str, dict]:
 def compare(before: Path, after: Path) -> int:
     a, b = json.loads(before.read_text()), json.loads(after.read_text())
     shared = sorted(set(a) & set(b))
-    moved = [k for k in shared if a[k] != b[k]]
-    for k in moved:
-        columns = sorted(c for c in set(a[k].get("columns", {})) | set(b[k].get("columns", {}))
-                         if a[k].get("columns", {}).get(c) != b[k].get("columns", {}).get(c))
+    moved = [k for k in shared if (a[k]["metrics"], a[k].get("seeds")) != (b[k]["metrics"], b[k].get("seeds"))]
+    for k in moved:  # the columns that moved, where both files have them per column
+        ca, cb = a[k].get("columns"), b[k].get("columns")
+        columns = sorted(c for c in set(ca) | set(cb) if ca.get(c) != cb.get(c)) if ca and cb else []
         print(f"differs: {k} ({a[k]['run']})" + (f": columns {', '.join(columns)}" if columns else ""))
     for name, only in (("before", set(a) - set(b)), ("after", set(b) - set(a))):
         for k in sorted(only):  # a config added or removed (its key changed): nothing to compare
