@@ -108,14 +108,18 @@ def test_a_run_killed_at_a_random_moment_resumes_bit_identical(tmp_path, referen
     ref = reference(config)
     run = Run(config, tmp_path).start()
     run.wait_for(run.file.exists)
-    first, t = run.saved()["interval"], time.monotonic()
-    run.wait_for(lambda: run.saved()["interval"] > first)
-    # Somewhere in the intervals after the second checkpoint, a few before the end at this speed.
-    delay = random.uniform(0.0, (time.monotonic() - t) * (config.num_evals - first - 3))
+    # A random checkpoint from the second to the third before the end, then a random moment of the
+    # interval after it (timed by the interval before it): the kill lands between checkpoints,
+    # never after the run has stored its record.
+    target = random.randint(min(max(run.saved()["interval"], 1) + 1, config.num_evals - 3), config.num_evals - 3)
+    run.wait_for(lambda: run.saved()["interval"] >= target - 1)
+    t = time.monotonic()
+    run.wait_for(lambda: run.saved()["interval"] >= target)
+    delay = random.uniform(0.0, time.monotonic() - t)
     time.sleep(delay)
     run.kill()
     saved = run.saved()
-    assert 2 <= saved["interval"] < config.num_evals, (delay, saved)
+    assert 2 <= saved["interval"] < config.num_evals, (target, delay, saved)
     assert not Store(run.results).has(config)
 
     stored = run.finish()
