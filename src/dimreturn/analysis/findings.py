@@ -292,7 +292,8 @@ def gradients_grow(curves: pd.DataFrame, method: str, kind: str = "actor", *, cl
         over = int((~np.isfinite(x)).sum())
         interval = iv.log_ratio(np.where(np.isfinite(x), x, FLOAT32_MAX), y)
         short = h1 < LONG_HORIZON
-        verdicts.append(UNSETTLED if short else _grows(interval) if interval.lo > 1 or not over else UNSETTLED)
+        verdict = _grows(interval)  # with an overflow only "holds" is told: the interval is of a lower bound
+        verdicts.append(UNSETTLED if short or (over and verdict != HOLDS) else verdict)
         overflow = (f"; {over} of {x.size} seeds overflow (inf) at H = {h1} and count at float32's largest value "
                     f"({FLOAT32_MAX:.1e}), so this is a lower bound" if over else "")
         parts.append(f"{env_label(env)}: peak {kind}-gradient std at H = {h1} over H = {h0} "

@@ -113,11 +113,10 @@ class RunningMoments:
         dimension the rows hold constant, as :attr:`scale` has it.
 
         A constant dimension (three of Hopper's and Walker2d's observations, which planar motion
-        keeps at exactly 0) standardises to 0 either way on real states. But a learned model's
-        draw there is not 0: with a floor of 1e-6 its noise at the ensemble's log-variance bound
-        (about 7e-3) reached the critic, the policy and the model's own next input as thousands of
-        standard deviations, and actor expansion's gradient through the ensemble was 1e4 times
-        the oracle's at H = 1 and inf from H = 5 on Hopper.
+        keeps at exactly 0) standardises to 0 either way on real states; a learned model's draw
+        there is its noise (about 7e-3 at the ensemble's log-variance bound), which a floor of
+        1e-6 would hand the critic, the policy and the model's next input as thousands of standard
+        deviations (tests/test_probes.py).
         """
         var = self.m2 / jnp.maximum(self.count, 1.0)
         var = jnp.where((self.count > 1) & (var >= 1e-12), var, 1.0)
