@@ -80,7 +80,7 @@ from rliable import library as rly
 
 from dimreturn.analysis import intervals as iv
 from dimreturn.config import CONTINUOUS_METHODS
-from dimreturn.config import parse_method
+from dimreturn.config import method_name, parse_method
 
 #: Columns that identify a run when a table has no ``key`` column.
 RUN_COLUMNS = ("env", "agent", "expansion", "model", "horizon", "particles", "gamma", "budget", "method")
@@ -737,7 +737,7 @@ def model_pairs(table: pd.DataFrame, agent: str = "sac") -> list[tuple[str, str]
     """The (oracle, learned model) method pairs of ``agent`` that ``table`` has both of, CE before
     AE: the pairs whose gap answers the paper's Q2 (arXiv 2412.20537, Section 3)."""
     present = set(present_methods(table, agent))
-    pairs = [(f"{agent}-{s}-oracle", f"{agent}-{s}-ensemble") for s in ("ce", "ae")]
+    pairs = [(method_name(agent, e, "oracle"), method_name(agent, e, "ensemble")) for e in ("critic", "actor")]
     return [p for p in pairs if set(p) <= present]
 
 

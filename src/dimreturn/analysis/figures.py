@@ -27,7 +27,7 @@ from matplotlib.lines import Line2D
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond
 from dimreturn.analysis.labels import ENV_ORDER, env_label, method_label  # noqa: F401  (re-exported)
-from dimreturn.config import ENV_LABELS, PAPER_HORIZONS, parse_method
+from dimreturn.config import ENV_LABELS, PAPER_HORIZONS, method_name, parse_method
 
 #: Okabe-Ito, the colour-blind-safe qualitative palette, for series that are not horizons.
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#F0E442", "#000000")
@@ -399,8 +399,7 @@ def gradient_stats(table: pd.DataFrame, kind: str = "actor", methods: Sequence[s
     if kind not in ("critic", "actor"):
         raise ValueError(f"kind = {kind!r}; allowed: critic, actor")
     if methods is None:
-        short = "ce" if kind == "critic" else "ae"
-        methods = [m for m in (f"{agent}-{short}-oracle", f"{agent}-{short}-ensemble")
+        methods = [m for m in (method_name(agent, kind, "oracle"), method_name(agent, kind, "ensemble"))
                    if m in ag.present_methods(table, agent)]
     clip_note = f" (values clipped at {clip:.0e})" if clip is not None else ""
     title = title if title is not None else f"{agent.upper()} {kind} gradients over parameters, IQM over seeds{clip_note}"

@@ -33,7 +33,7 @@ from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
 from dimreturn.analysis.labels import (FAILS, HOLDS, UNMEASURED, UNSETTLED, VERDICTS,  # noqa: F401  (re-exported)
                                       ci, env_label, method_label, num)
-from dimreturn.config import parse_method
+from dimreturn.config import method_name, parse_method
 
 #: What "only marginally" and "matches" allow, in normalized return (the baseline's best IQM is 1).
 MARGIN = 0.1
@@ -378,10 +378,10 @@ def continuous(table: pd.DataFrame, saturation: pd.DataFrame, agent: str = "sac"
         "Horizon, Retrace": stops_with_horizon(saturation, f"{agent}-retrace", CLAIMS["retrace"]),
         "Horizon, AE": all_of(CLAIMS["ae"], {
             method_label(m): stops_with_horizon(saturation, m, CLAIMS["ae"])
-            for m in (f"{agent}-ae-oracle", f"{agent}-ae-ensemble")}),
+            for m in (method_name(agent, "actor", "oracle"), method_name(agent, "actor", "ensemble"))}),
     }
-    for kind in ("ce", "ae"):
-        oracle, nn = f"{agent}-{kind}-oracle", f"{agent}-{kind}-ensemble"
+    for kind, expansion in (("ce", "critic"), ("ae", "actor")):
+        oracle, nn = method_name(agent, expansion, "oracle"), method_name(agent, expansion, "ensemble")
         gap = ag.final_performance_gap(table, oracle, nn) if {oracle, nn} <= present else none
         out[f"Model accuracy, {kind.upper()}"] = model_accuracy(gap, kind.upper())
     retrace, nn = f"{agent}-retrace", f"{agent}-ce-ensemble"
