@@ -84,6 +84,37 @@ def test_a_train_is_fixed_at_construction():
     assert tr.schedule == cut and tr.env is env
 
 
+@pytest.mark.parametrize("agent, env_name", [("sac", "inverted_pendulum"), ("ddpg", "inverted_pendulum"),
+                                             ("dqn", "breakout")])
+def test_the_one_step_target_bootstraps_from_the_target_value(agent, env_name):
+    """At H = 0 each agent's critic target is ``r + gamma (1 - d) V(s')`` with the ``V`` of its
+    ``target_value`` (arXiv 2412.20537 ``eq:max_ent_critic_loss``; DQN's ``max_a Q'``), the key
+    passed through; DDPG's ``V(s')`` is ``target_q`` at its target policy's action, DQN's the
+    largest ``target_q`` over the actions."""
+    cfg = Config(env_name, agent=agent, budget="smoke")
+    tr = Train(cfg)
+    rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
+    state, norm = rs.agent, rs.norm
+    # the online networks moved away from the targets, so that the two cannot be confused
+    state = tr.agent.update(state, rs.model, norm, rs.replay, jax.random.PRNGKey(4), rs.step)[0]
+    batch = rb.sample(rs.replay, jax.random.PRNGKey(1), 32)
+    key = jax.random.PRNGKey(2)
+    y, var = tr.agent.critic_target(state, rs.model, norm, batch, key)
+    v = tr.agent.target_value(state, norm, batch["next_obs"], key)
+    expected = batch["reward"] + cfg.gamma * (1.0 - batch["terminated"]) * v
+    np.testing.assert_allclose(np.asarray(y), np.asarray(expected), rtol=1e-6, atol=1e-6)
+    assert float(jnp.abs(var).max()) == 0.0
+    obs = batch["next_obs"]
+    if agent == "ddpg":
+        a, _ = tr.agent.target_policy(state, norm)(obs, key)
+        np.testing.assert_allclose(np.asarray(v), np.asarray(tr.agent.target_q(state, norm, obs, a)), rtol=1e-6)
+    if agent == "dqn":
+        every = jnp.stack([tr.agent.target_q(state, norm, obs, jnp.full(obs.shape[:1], i, jnp.int32))
+                           for i in range(tr.env.num_actions)], -1)
+        np.testing.assert_array_equal(np.asarray(v), np.asarray(every.max(-1)))
+        assert not np.allclose(np.asarray(every), np.asarray(tr.agent.q_values(state.online, obs)))
+
+
 def test_a_toy_agent_and_model_go_through_the_loop():
     env = LinearEnv(limit=float("inf"), episode_steps=12)
     cfg = Config("inverted_pendulum", agent="sac", budget="smoke", seeds=2, num_envs=2, num_evals=3,

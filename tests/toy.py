@@ -158,6 +158,15 @@ class ToyAgent:
 
     target_policy = policy
 
+    def target_q(self, state, norm, obs, action):
+        """The linear critic, whatever the action (it has no target copy)."""
+        del norm, action
+        return obs @ state["w"]
+
+    def target_value(self, state, norm, obs, key):
+        del norm, key
+        return obs @ state["w"]
+
     def critic_target(self, state, model, norm, batch, key):
         """``[B]`` H-step targets: the replayed transition, then ``H`` model steps of the zero
         policy; one particle (variance zero)."""
@@ -168,7 +177,8 @@ class ToyAgent:
 
         def one(obs1, r0, d0, k):
             ro = rollout(self.model, model, self.model.start(None, obs1, k), obs1, policy, self.horizon, k, done=d0)
-            return expansion_target(r0, d0, ro.rewards, ro.terminated, state["w"] @ ro.obs[-1], self.gamma)
+            return expansion_target(r0, d0, ro.rewards, ro.terminated, self.target_value(state, norm, ro.obs[-1], k),
+                                    self.gamma)
 
         B = batch["reward"].shape[0]
         y = jax.vmap(one)(batch["next_obs"], batch["reward"], batch["terminated"], jax.random.split(key, B))

@@ -77,13 +77,13 @@ def _targets(agent, agent_state, norm, windows, key, gamma: float, lam: float):
     params = agent_state.params
     H = windows["reward"].shape[1] - 1
     nobs = norm(windows["obs"][:, 1:])  # s_1..s_H
-    q = agent.critic_net.apply(params.target_critic, nobs, windows["action"][:, 1:]).min(-1)
+    q = agent.target_q(agent_state, norm, windows["obs"][:, 1:], windows["action"][:, 1:])
     mean, std = agent.dist(params.policy, nobs)
     log_pi = tanh_log_prob(mean, std, windows["raw_action"][:, 1:])
     traces = jnp.exp(jnp.minimum(0.0, log_pi - windows["log_prob"][:, 1:]))
     alpha = agent.alpha(params)
     v_replayed = q - alpha * log_pi  # V(s_t) at the replayed action, t = 1..H
-    v_last = agent.value(params, params.target_critic, norm, windows["next_obs"][:, H], key)  # V(s_{H+1})
+    v_last = agent.target_value(agent_state, norm, windows["next_obs"][:, H], key)  # V(s_{H+1})
     values = jnp.concatenate([v_replayed, v_last[:, None]], axis=1)
     term, trunc = windows["terminated"], windows["truncated"]
     retrace = jax.vmap(retrace_target, (0, 0, 0, 0, 0, 0, None, None))(
@@ -158,31 +158,3 @@ def summary(table: pd.DataFrame) -> pd.DataFrame:
     out["windows"] = out["windows"].astype(int)
     out["with_termination"] = out["with_termination"].astype(int)
     return out
-
-
-def identity_figure(table: pd.DataFrame):
-    """Retrace against the H-step target, one panel per data set, one colour per H: on-policy
-    points lie on the diagonal, uniform-behaviour points leave it."""
-    import matplotlib.pyplot as plt
-
-    from dimreturn.analysis.figures import _STYLE, horizon_palette
-
-    data = list(dict.fromkeys(table["data"]))
-    horizons = sorted(table["horizon"].unique())
-    pal = horizon_palette(horizons)
-    with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(1, len(data), squeeze=False, figsize=(3.3 * len(data) + 0.4, 3.2),
-                                 layout="constrained")
-        for ax, name in zip(axes[0], data):
-            d = table[table["data"] == name]
-            lo = float(min(d["n_step"].min(), d["retrace"].min()))
-            hi = float(max(d["n_step"].max(), d["retrace"].max()))
-            ax.plot([lo, hi], [lo, hi], color="#777777", lw=0.8, ls="--", label="_diagonal")
-            for h in horizons:
-                dh = d[d["horizon"] == h]
-                ax.scatter(dh["n_step"], dh["retrace"], s=6, color=pal[h], alpha=0.6, lw=0, label=f"H={h}")
-            ax.set_title(name)
-            ax.set_xlabel("H-step target $Q^H$ (eq. n_step_q)")
-            ax.set_ylabel("Retrace target $Q^H_{RT}$")
-        axes[0, -1].legend(loc="lower right", markerscale=2.5, fontsize=7)
-    return fig

@@ -165,6 +165,14 @@ class ContinuousAgent:
         a, ent = self.target_action(params, nobs, key)
         return self.critic_net.apply(critic, nobs, a).min(-1) + ent
 
+    def target_q(self, state: AgentState, norm: Normalizer, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """``min_i Q'_i(s, a)`` (:meth:`dimreturn.rl.contracts.Agent.target_q`)."""
+        return self.critic_net.apply(state.params.target_critic, norm(obs), action).min(-1)
+
+    def target_value(self, state: AgentState, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """:meth:`value` of the target critic (:meth:`dimreturn.rl.contracts.Agent.target_value`)."""
+        return self.value(state.params, state.params.target_critic, norm, obs, key)
+
     # ----- critic targets -----------------------------------------------------------------
     def critic_target(self, state: AgentState, model: Any, norm: Normalizer, batch: Any, key: jax.Array):
         """Stop-gradient targets ``[B]`` for the replayed ``(s_0, a_0)``, and their particle variance

@@ -140,6 +140,15 @@ class Agent(Protocol):
         ``batch``: replay rows ``[B]``, or windows ``[B, window]`` where :attr:`window` > 1
         (Retrace); ``model``: the dynamics model's parameters, as in :meth:`update`."""
 
+    def target_q(self, state: Any, norm: Normalizer, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """The target critic's ``Q'(s, a)`` of observations ``obs [B, ...]`` and actions
+        ``action [B, ...]``: ``[B]`` (SAC and DDPG the smaller of their twin critics)."""
+
+    def target_value(self, state: Any, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """The bootstrap ``V(s)`` of the targets, from the target critic, of ``obs [B, ...]``:
+        ``[B]`` (arXiv 2412.20537 ``eq:n_step_q``: SAC ``min Q'(s, a) - alpha log pi(a|s)`` with one
+        action drawn, DDPG ``min Q'(s, mu'(s))``, DQN ``max_a Q'(s, a)``)."""
+
     def policy(self, state: Any, norm: Normalizer) -> RolloutPolicy:
         """The current policy without exploration noise, as a rollout takes it
         (``obs, key -> (action, entropy bonus)``; :func:`dimreturn.rl.models.rollout`): SAC a sample

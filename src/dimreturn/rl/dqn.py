@@ -238,6 +238,16 @@ class DQNAgent:
         del norm
         return self.greedy_policy(state.target)
 
+    def target_q(self, state: DQNState, norm: Normalizer, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """``Q'(s, a)`` of the target network (:meth:`dimreturn.rl.contracts.Agent.target_q`)."""
+        del norm
+        return jnp.take_along_axis(self.q_values(state.target, obs), action[..., None], -1)[..., 0]
+
+    def target_value(self, state: DQNState, norm: Normalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """``max_a Q'(s, a)`` (:meth:`dimreturn.rl.contracts.Agent.target_value`)."""
+        del norm, key
+        return self.q_values(state.target, obs).max(-1)
+
     def oracle_rollouts(self, target: Any, batch: Any, key: jax.Array):
         """``H`` oracle steps of the greedy policy from each replayed real next state ``s_1``
         (restored from its snapshot with fresh simulator randomness; frozen if ``s_1`` is terminal)."""

@@ -104,7 +104,7 @@ class CheckpointProbes:
         self.spec = spec = config.probes
         self.gamma = config.gamma
         self.batch_size = config.batch_size
-        self.oracle = Oracle(env)
+        self.oracle = Oracle.for_run(config, env, schedule)
         self.models = {}
         for name in spec.models:
             if name == "oracle":
@@ -220,14 +220,14 @@ class CheckpointProbes:
                 key: jax.Array) -> dict[str, jax.Array]:
         """The CE targets' variance and bias against Monte Carlo returns on the pairs of ``batch``
         (``obs``, ``action``, ``snapshot`` ``[N, ...]``)."""
-        spec, gamma, p = self.spec, self.gamma, agent_state.params
+        spec, gamma = self.spec, self.gamma
         max_h = max(spec.horizons)
         names = list(self.models)
 
         policy = agent.target_policy(agent_state, norm)  # the policy that critic targets evaluate
 
         def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
-            return agent.value(p, p.target_critic, norm, obs, k)
+            return agent.target_value(agent_state, norm, obs, k)
 
         def particle(snapshot, action, k):
             """One particle of the CE target of every model and H: ``[models, horizons]``."""

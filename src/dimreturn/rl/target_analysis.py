@@ -78,13 +78,12 @@ def mean_over_samples(per_sample: Any, batch: dict, key: jax.Array, chunk: int) 
 def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch: dict, key: jax.Array,
                   spec: TargetAnalysis, gamma: float) -> dict[str, jax.Array]:
     """:func:`measure` on given pairs: ``batch`` has ``obs``, ``action``, ``snapshot`` ``[N, ...]``."""
-    params = agent_state.params
     max_h = max(spec.horizons)
 
     policy = agent.policy(agent_state, norm)  # the current policy (DDPG: its online mean)
 
     def value(obs, k):  # V(s) = min Q'(s, a) - alpha log pi(a|s), a ~ pi
-        return agent.value(params, params.target_critic, norm, obs, k)
+        return agent.target_value(agent_state, norm, obs, k)
 
     def targets(snapshot, action, k):
         """Q^H(s, a) for every H in spec.horizons, one particle."""
@@ -108,7 +107,7 @@ def measure_batch(agent: Any, oracle: Oracle, agent_state: Any, norm: Any, batch
         k_t, k_mc = jax.random.split(k)
         keys_t = jax.random.split(k_t, spec.particles)
         q_h = jax.vmap(lambda kk: targets(snapshot, action, kk))(keys_t)  # [P, len(horizons)]
-        q0 = agent.critic_net.apply(params.target_critic, norm(obs), action).min(-1)
+        q0 = agent.target_q(agent_state, norm, obs, action)
         q_h = jnp.where(jnp.asarray(spec.horizons) == 0, q0, q_h)
         q_mc = jax.vmap(lambda kk: monte_carlo(oracle, policy, snapshot, action, kk, spec.mc_horizon, gamma))(
             jax.random.split(k_mc, spec.particles))

@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 from flax import struct
 
-from dimreturn.rl import contracts, replay as rb
+from dimreturn.rl import contracts, replay as rb, target_analysis
 from dimreturn import envs
 from dimreturn.rl.checkpoint import Checkpoint
 from dimreturn.config import Config
@@ -36,6 +36,7 @@ from dimreturn.rl.factories import make_agent, make_model
 from dimreturn.envs.base import Env, EnvState, tree_where
 from dimreturn.rl.models import Oracle
 from dimreturn.rl.networks import Normalizer
+from dimreturn.rl.probes import CheckpointProbes
 from dimreturn.rl.records import CONTINUOUS_METRICS, DIVERGENCE_REASONS, DQN_METRICS, RunResult, SeedFate
 from dimreturn.rl.train_utils import all_finite
 
@@ -86,10 +87,10 @@ class Train:
         # update loop share one trace of the update (XLA inlines the call).
         self._agent_update = jax.jit(self.agent.update)
         self.capacity = max(1, config.max_replay // config.num_envs)
+        # The Q3 analysis restarts the simulator whatever the run's own model is.
+        self.oracle = Oracle.for_run(config, self.env, self.schedule) if config.target_analysis else None
         self.probes = None
         if config.probes is not None:
-            from dimreturn.rl.probes import CheckpointProbes
-
             self.probes = CheckpointProbes(config, self.env, self.schedule)
         self._built = True
 
@@ -313,11 +314,9 @@ class Train:
             rs = rs.replace(key=key)
             metrics.update(self.model.metrics(rs.model, rs.norm, rs.replay, k))
         if self.config.target_analysis is not None:  # Q3: the target distributions at this checkpoint
-            from dimreturn.rl import target_analysis
-
             key, k = jax.random.split(rs.key)
             rs = rs.replace(key=key)
-            metrics.update(target_analysis.measure(self.agent, Oracle(self.env), rs.agent, rs.norm, rs.replay, k,
+            metrics.update(target_analysis.measure(self.agent, self.oracle, rs.agent, rs.norm, rs.replay, k,
                                                    self.config.target_analysis, self.config.gamma))
         metrics["step"] = rs.step
         return rs, metrics
