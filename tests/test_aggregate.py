@@ -341,3 +341,15 @@ def test_computation_time_table_layout():
                                      (float("nan"), "–")])
 def test_format_duration(s, text):
     assert tables.format_duration(s) == text
+
+
+def test_by_horizon_reads_a_result_table_one_column_per_horizon():
+    """Cells by hand; a cell without a row stays empty rather than disappearing."""
+    t = pd.DataFrame({"env": ["a", "a", "a", "b", "b"], "method": ["m", "m", "m", "m", "n"],
+                      "horizon": [0, 1, 1, 0, 1], "iqm": [1.0, 2.0, 5.0, 3.0, 4.0]})
+    peak = ag.by_horizon(t, "iqm", index=("env", "method"), agg="max")
+    assert list(peak.columns) == [0, 1]
+    assert peak.loc[("a", "m"), 1] == 5.0 and peak.loc[("b", "m"), 0] == 3.0
+    assert np.isnan(peak.loc[("b", "n"), 0])
+    mean = ag.by_horizon(t, "iqm", index=("env",))
+    assert mean.loc["a", 1] == 3.5 and mean.loc["b", 1] == 4.0

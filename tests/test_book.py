@@ -173,7 +173,7 @@ def test_target_table_from_the_records_wide_columns():
     import numpy as np
     import pandas as pd
 
-    from dimreturn.analysis.tidy import target_horizons, target_table
+    from dimreturn.analysis.tidy import target_horizons, target_summary, target_table
 
     rows = []
     for seed in (0, 1):
@@ -191,6 +191,10 @@ def test_target_table_from_the_records_wide_columns():
     assert list(t.loc[t["horizon"] == 3, "wasserstein"]) == [0.0, 0.0, 0.0]
     assert list(t.loc[t["horizon"] == 1, "return"]) == [0.0, 10.0, 20.0]
     assert np.array_equal(t.loc[t["horizon"] == 1, "checkpoint"], [0, 1, 2])
+    summary = target_summary(t)  # over the checkpoints of seed 0: target means 0, 1, 2
+    assert summary.loc[("inverted_pendulum", 1), "target_mean"] == 1.0
+    assert summary.loc[("inverted_pendulum", 3), "target_var"] == pytest.approx(0.3)
+    assert summary.loc[("inverted_pendulum", 0), "wasserstein"] == 3.0
 
 
 def test_narrative_names_the_best_horizon_of_each_method():

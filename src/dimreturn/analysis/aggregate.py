@@ -79,6 +79,7 @@ import pandas as pd
 from rliable import library as rly
 
 from dimreturn.analysis import intervals as iv
+from dimreturn.analysis.labels import family_label
 from dimreturn.config import CONTINUOUS_METHODS
 from dimreturn.config import method_name, parse_method
 
@@ -632,6 +633,13 @@ def _scalar_statistic(table, methods, paper_fn, seed_fn, name, *, confidence, ba
     return pd.DataFrame(rows, columns=_SCALAR_COLUMNS)
 
 
+def by_horizon(table: pd.DataFrame, value: str = "estimate", index: Sequence[str] = ("method",),
+               agg: str = "mean") -> pd.DataFrame:
+    """A result table as a reader scans it: one row per ``index``, one column per horizon H,
+    ``value`` in the cells (``agg`` over rows that share a cell: 'max' for a curve's peak)."""
+    return table.pivot_table(index=list(index), columns="horizon", values=value, aggfunc=agg, dropna=False)
+
+
 def final_performance(table: pd.DataFrame, methods: Sequence[str] | None = None, *, confidence: float = 0.95,
                       baseline: Selector = None, metric: str = "eval_return", diverged: str = "zero",
                       across: str = "mean", envs: Sequence[str] | None = None,
@@ -745,8 +753,7 @@ def model_gaps(table: pd.DataFrame, agent: str = "sac", *, envs: Sequence[str] |
                confidence: float = 0.95) -> dict[str, pd.DataFrame]:
     """Per pair of :func:`model_pairs`, labelled 'SAC-CE' etc.: oracle minus learned model in
     end-of-training score at each H (:func:`final_performance_gap`)."""
-    short = {"critic": "CE", "actor": "AE"}
-    return {f"{agent.upper()}-{short[parse_method(oracle)[1]]}":
+    return {family_label(agent, parse_method(oracle)[1]):
             final_performance_gap(table, oracle, ensemble, envs=envs, confidence=confidence)
             for oracle, ensemble in model_pairs(table, agent)}
 

@@ -26,7 +26,7 @@ from matplotlib.lines import Line2D
 
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import beyond
-from dimreturn.analysis.labels import ENV_ORDER, env_label, method_label  # noqa: F401  (re-exported)
+from dimreturn.analysis.labels import ENV_ORDER, env_label, expansion_label, family_label, method_label  # noqa: F401  (re-exported)
 from dimreturn.config import ENV_LABELS, PAPER_HORIZONS, method_name, parse_method
 
 #: Okabe-Ito, the colour-blind-safe qualitative palette, for series that are not horizons.
@@ -459,10 +459,10 @@ def selected_gradients(table: pd.DataFrame, envs: Sequence[str] = ("cartpole_swi
     """fig:expansion_selected_grads: (a) the critic-gradient std of CE and (b) the actor-gradient
     std of AE, one column per (env, model), one line per H, clipped at ``clip`` (1e0 in the
     paper). Axes: 2 x (envs x models present); lines per panel: one per H."""
-    rows = [("critic", "ce"), ("actor", "ae")]
+    rows = ("critic", "actor")  # the expansion of each row, whose gradient it shows
     present = set(ag.present_methods(table, agent))
     envs = _order_envs([e for e in envs if e in set(table["env"])])
-    models = [m for m in ("oracle", "ensemble") if any(f"{agent}-{s}-{m}" in present for _, s in rows)]
+    models = [m for m in ("oracle", "ensemble") if any(method_name(agent, k, m) in present for k in rows)]
     cols = [(e, m) for e in envs for m in models]
     if not cols:
         raise ValueError("no CE/AE runs in the selected envs")
@@ -471,10 +471,10 @@ def selected_gradients(table: pd.DataFrame, envs: Sequence[str] = ("cartpole_swi
     with plt.rc_context(_STYLE):
         fig, axes = plt.subplots(2, len(cols), squeeze=False, sharey="row",
                                  figsize=(2.4 * len(cols) + 0.6, 4.4), layout="constrained")
-        for r, (kind, short) in enumerate(rows):
+        for r, kind in enumerate(rows):
             for c, (env, model) in enumerate(cols):
                 ax = axes[r, c]
-                method = f"{agent}-{short}-{model}"
+                method = method_name(agent, kind, model)
                 if method not in present:
                     _no_runs(ax)
                 else:
@@ -491,7 +491,7 @@ def selected_gradients(table: pd.DataFrame, envs: Sequence[str] = ("cartpole_swi
                 ax.xaxis.set_major_locator(ticker.MaxNLocator(4))
                 ax.set_title(f"{env_label(env)} ({'oracle' if model == 'oracle' else 'NN'})")
                 if c == 0:
-                    ax.set_ylabel(f"({'ab'[r]}) {agent.upper()}-{short.upper()}\n{kind} gradient std",
+                    ax.set_ylabel(f"({'ab'[r]}) {family_label(agent, kind)}\n{kind} gradient std",
                                   fontweight="bold")
                 if r == 1:
                     ax.set_xlabel("env steps")
@@ -725,11 +725,12 @@ def compounding_error(table: pd.DataFrame, *, agent: str = "sac", envs: Sequence
             if gap.empty:
                 continue
             all_h = sorted(set(all_h) | set(gap["horizon"]))
-            name = method_label(oracle, agent=False).split(" ")[0]
+            expansion = parse_method(oracle)[1]
+            name = expansion_label(expansion)
             x = np.log2(gap["horizon"].to_numpy(float)) + off
             ax_g.errorbar(x, gap["estimate"], yerr=[gap["estimate"] - gap["lo"], gap["hi"] - gap["estimate"]],
                           fmt=markers.get(name, "o") + "-", ms=4, lw=1.0, capsize=0, elinewidth=1.4,
-                          label=f"{agent.upper()}-{name}", color={"CE": OKABE_ITO[0], "AE": OKABE_ITO[5]}.get(name))
+                          label=family_label(agent, expansion), color={"CE": OKABE_ITO[0], "AE": OKABE_ITO[5]}.get(name))
         if all_h:
             ax_g.set_xticks(np.log2(all_h), [str(h) for h in all_h])
         ax_g.set_xlabel("rollout horizon H")
@@ -904,3 +905,28 @@ def cost_of_return(table: pd.DataFrame, timing: pd.DataFrame, methods: Sequence[
             Line2D([], [], color=colours[m], marker="o", label=method_label(m, False)) for m in methods]
         fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), handlelength=1.6)
     return _finish(fig, title)
+
+
+def retrace_identity(table: pd.DataFrame) -> matplotlib.figure.Figure:
+    """Appendix A's identity: Retrace against the H-step target, one panel per data set of
+    :func:`dimreturn.analysis.appendix_a.on_policy_identity`, one colour per H. On-policy points
+    lie on the diagonal, uniform-behaviour points leave it."""
+    data = list(dict.fromkeys(table["data"]))
+    horizons = sorted(table["horizon"].unique())
+    pal = horizon_palette(horizons)
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(1, len(data), squeeze=False, figsize=(3.3 * len(data) + 0.4, 3.2),
+                                 layout="constrained")
+        for ax, name in zip(axes[0], data):
+            d = table[table["data"] == name]
+            lo = float(min(d["n_step"].min(), d["retrace"].min()))
+            hi = float(max(d["n_step"].max(), d["retrace"].max()))
+            ax.plot([lo, hi], [lo, hi], color="#777777", lw=0.8, ls="--", label="_diagonal")
+            for h in horizons:
+                dh = d[d["horizon"] == h]
+                ax.scatter(dh["n_step"], dh["retrace"], s=6, color=pal[h], alpha=0.6, lw=0, label=f"H={h}")
+            ax.set_title(name)
+            ax.set_xlabel("H-step target $Q^H$ (eq. n_step_q)")
+            ax.set_ylabel("Retrace target $Q^H_{RT}$")
+        axes[0, -1].legend(loc="lower right", markerscale=2.5, fontsize=7)
+    return fig

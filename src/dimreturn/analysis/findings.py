@@ -32,7 +32,7 @@ import pandas as pd
 from dimreturn.analysis import aggregate as ag
 from dimreturn.analysis import intervals as iv
 from dimreturn.analysis.labels import (FAILS, HOLDS, UNMEASURED, UNSETTLED, VERDICTS,  # noqa: F401  (re-exported)
-                                      ci, env_label, method_label, num)
+                                      ci, env_label, expansion_label, family_label, method_label, num)
 from dimreturn.config import method_name, parse_method
 
 #: What "only marginally" and "matches" allow, in normalized return (the baseline's best IQM is 1).
@@ -373,18 +373,18 @@ def continuous(table: pd.DataFrame, saturation: pd.DataFrame, agent: str = "sac"
     present = set(ag.present_methods(table, agent)) if len(table) else set()
     none = pd.DataFrame(columns=ag.GAP_COLUMNS)
     out = {
-        "Horizon, CE (oracle)": stops_with_horizon(saturation, f"{agent}-ce-oracle", CLAIMS["ce"]),
-        "Horizon, CE (NN)": stops_with_horizon(saturation, f"{agent}-ce-ensemble", CLAIMS["ce"]),
-        "Horizon, Retrace": stops_with_horizon(saturation, f"{agent}-retrace", CLAIMS["retrace"]),
+        "Horizon, CE (oracle)": stops_with_horizon(saturation, method_name(agent, "critic", "oracle"), CLAIMS["ce"]),
+        "Horizon, CE (NN)": stops_with_horizon(saturation, method_name(agent, "critic", "ensemble"), CLAIMS["ce"]),
+        "Horizon, Retrace": stops_with_horizon(saturation, method_name(agent, "retrace", None), CLAIMS["retrace"]),
         "Horizon, AE": all_of(CLAIMS["ae"], {
             method_label(m): stops_with_horizon(saturation, m, CLAIMS["ae"])
             for m in (method_name(agent, "actor", "oracle"), method_name(agent, "actor", "ensemble"))}),
     }
-    for kind, expansion in (("ce", "critic"), ("ae", "actor")):
+    for expansion in ("critic", "actor"):
         oracle, nn = method_name(agent, expansion, "oracle"), method_name(agent, expansion, "ensemble")
         gap = ag.final_performance_gap(table, oracle, nn) if {oracle, nn} <= present else none
-        out[f"Model accuracy, {kind.upper()}"] = model_accuracy(gap, kind.upper())
-    retrace, nn = f"{agent}-retrace", f"{agent}-ce-ensemble"
+        out[f"Model accuracy, {expansion_label(expansion)}"] = model_accuracy(gap, expansion_label(expansion))
+    retrace, nn = method_name(agent, "retrace", None), method_name(agent, "critic", "ensemble")
     gap = ag.final_performance_gap(table, retrace, nn) if {retrace, nn} <= present else none
     out["Retrace against CE (NN)"] = retrace_matches_model(gap, _costs(timing, retrace, nn),
                                                            flops=_costs(timing, retrace, nn, "flops_per_update"))
@@ -451,11 +451,11 @@ def gradients(sac: pd.DataFrame, ddpg: pd.DataFrame, probes: pd.DataFrame | None
     :func:`dimreturn.analysis.tidy.probe_runs` for ``actor_grad_std``), from the probes at the
     checkpoints of plain SAC runs, each seed's peak over its probed checkpoints."""
     out = {}
-    tables = [(agent.upper() + "-AE", agent, table) for agent, table in (("sac", sac), ("ddpg", ddpg))]
+    tables = [(family_label(agent, "actor"), agent, table) for agent, table in (("sac", sac), ("ddpg", ddpg))]
     if probes is not None:
-        tables.append(("SAC-AE, probes", "sac", probes))
+        tables.append((f"{family_label('sac', 'actor')}, probes", "sac", probes))
     for name, agent, table in tables:
-        methods = (f"{agent}-ae-oracle", f"{agent}-ae-ensemble")
+        methods = (method_name(agent, "actor", "oracle"), method_name(agent, "actor", "ensemble"))
         per = {method_label(m): gradients_grow(table, m, "actor", claim=CLAIMS["ae_gradients"]) for m in methods}
         out[f"Actor gradients, {name}"] = all_of(CLAIMS["ae_gradients"], per)
     return out

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dimreturn.config import ENV_LABELS, parse_method
+from dimreturn.config import ENV_LABELS, method_name, parse_method
 
 #: The words of every verdict on a claim of the paper (:mod:`dimreturn.analysis.findings`, the
 #: saturating-horizon table of :mod:`dimreturn.analysis.beyond`): the run's evidence supports it,
@@ -24,6 +24,16 @@ _MODEL = {"oracle": "oracle", "ensemble": "NN"}
 def env_label(env: str) -> str:
     """'inverted_pendulum' -> 'InvertedPendulum' (the paper's spelling)."""
     return ENV_LABELS.get(env, env.replace("_", " ").title())
+
+
+def expansion_label(expansion: str) -> str:
+    """'critic' -> 'CE', 'actor' -> 'AE', 'retrace' -> 'Retrace' (the paper's abbreviations)."""
+    return _EXPANSION[expansion]
+
+
+def family_label(agent: str, expansion: str) -> str:
+    """A method family without its model: ('sac', 'critic') -> 'SAC-CE'."""
+    return method_label(method_name(agent, expansion, None))
 
 
 def method_label(method: str, agent: bool = True) -> str:

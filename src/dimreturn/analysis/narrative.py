@@ -72,7 +72,7 @@ def final_performance(stats: pd.DataFrame, agent: str = "sac") -> str:
         if (exp["gain_lo"] > 0).any():
             above.append(method_label(method, agent=False))
     head = (f"{len(above)} of {n} expansion method{'s' if n != 1 else ''} "
-            f"{'has' if len(above) == 1 else 'have'} a horizon that gains over the {agent.upper()} baseline: the 95 % "
+            f"{'has' if len(above) == 1 else 'have'} a horizon that gains over the {method_label(agent)} baseline: the 95 % "
             f"interval of the difference of end-of-training scores lies above 0"
             + (f" ({', '.join(above)})." if above else ".")
             + " The best H and the changes along H are the paper's statistic, the maximum over training of the IQM "

@@ -105,6 +105,12 @@ def target_table(curves: pd.DataFrame, seed: int | None = None) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
+def target_summary(targets: pd.DataFrame) -> pd.DataFrame:
+    """:func:`target_table` averaged over its checkpoints: per env and H, the mean Wasserstein-1
+    distance to the Monte Carlo returns and the targets' mean and variance."""
+    return targets.groupby(["env", "horizon"])[["wasserstein", "target_mean", "target_var"]].mean()
+
+
 def device_label(provenance: Mapping[str, Any]) -> str:
     """'CPU: AMD EPYC 7B13 (2 cores)' or 'gpu: NVIDIA H100' from a record's provenance."""
     platform = provenance.get("platform") or "unknown"
