@@ -92,7 +92,7 @@ def run_probes(out: Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     table = out / "costs.json"
     for config in probes():  # one at a time, each with its own segment length
-        worker = functools.partial(costs._probe_worker, steps=PROBE_ENVS[config.env])
+        worker = functools.partial(costs.probe_worker, steps=PROBE_ENVS[config.env])
         costs.measure_missing("paper", table, worker=worker, configs=[config])
     return 0
 

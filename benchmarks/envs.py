@@ -229,7 +229,7 @@ def mujoco_free_table(names, backends) -> None:
     print("|---|---|---|---|")
     for name in names:
         for backend in backends:
-            result = _try(mujoco_free_running_error, envs.make(name, action_repeat=1, backend=backend))
+            result = attempt(mujoco_free_running_error, envs.make(name, action_repeat=1, backend=backend))
             cells = [result, ""] if isinstance(result, str) else [str(result[0]), f"{result[1]:.1e}"]
             print(f"| {name} | {backend} | " + " | ".join(cells) + " |", flush=True)
 
@@ -272,14 +272,16 @@ def return_gradient(env: envs.Env, batch=8, horizon=10):
     return bool(np.all(np.isfinite(grad))), float(np.nanmean(np.abs(grad)))
 
 
-def _try(fn, *args):
+def attempt(fn, *args):
+    """``fn(*args)``, or the reason it failed as a table cell."""
     try:
         return fn(*args)
     except Exception as err:  # a backend that cannot do something is a result too
         return f"failed: {type(err).__name__}: {str(err).splitlines()[0][:70]}"
 
 
-def _fmt(x, spec):
+def cell(x, spec):
+    """A measured number as a table cell by ``spec`` (a format or a function); a failure's text as it is."""
     return x if isinstance(x, str) else format(x, spec) if not callable(spec) else spec(x)
 
 
@@ -302,17 +304,17 @@ def backend_table(names, backends, columns=tuple(BACKEND_COLUMNS)) -> None:
             cells = []
             for column in columns:
                 if column == "steps1":
-                    cells.append(_fmt(_try(steps_per_second, env, 1, 200), fmt_rate))
+                    cells.append(cell(attempt(steps_per_second, env, 1, 200), fmt_rate))
                 elif column == "steps128":
-                    cells.append(_fmt(_try(steps_per_second, env, 128, 20), fmt_rate))
+                    cells.append(cell(attempt(steps_per_second, env, 128, 20), fmt_rate))
                 elif column == "mujoco":
-                    cells.append(_fmt(_try(mujoco_one_step_error, env), ".1e"))
+                    cells.append(cell(attempt(mujoco_one_step_error, env), ".1e"))
                 elif column == "snapshot":
-                    cells.append(_fmt(_try(snapshot_fidelity, env), ".1e"))
+                    cells.append(cell(attempt(snapshot_fidelity, env), ".1e"))
                 elif column == "size":
                     cells.append(str(env.snapshot_size))
                 elif column == "gradient":
-                    grad = _try(return_gradient, envs.make(name, backend=backend))
+                    grad = attempt(return_gradient, envs.make(name, backend=backend))
                     cells.append(grad if isinstance(grad, str) else f"{'yes' if grad[0] else 'NO'}, {grad[1]:.1e}")
             print(f"| {name} | {backend} | {float(env.brax_env.dt):.3f} | " + " | ".join(cells) + " |", flush=True)
 

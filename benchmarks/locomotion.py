@@ -47,9 +47,9 @@ _spec.loader.exec_module(bench)
 
 
 def on_backend(name: str, backend: str) -> None:
-    """Train and envs.make build ``name`` on ``backend`` from now on in this process."""
+    """Train and envs.make build ``name`` on ``backend`` from now on in this process (``envs.make``
+    caches an env per backend, so the default's change is all it takes)."""
     brax_envs.BACKENDS[name] = backend
-    envs._make.cache_clear()
 
 
 def update_cpu_seconds(name: str, horizon: int = 3) -> float:
@@ -161,11 +161,11 @@ def main(argv=None) -> None:
             on_backend(name, backend)
             raw = envs.make(name, action_repeat=1)
             agent = envs.make(name)
-            rate = bench._fmt(bench._try(bench.steps_per_second, raw, 128, 20), bench.fmt_rate)
-            update = "not run" if args.no_update else bench._fmt(bench._try(update_cpu_seconds, name), ".3f")
-            grad = bench._try(bench.return_gradient, agent, 8, 30)
+            rate = bench.cell(bench.attempt(bench.steps_per_second, raw, 128, 20), bench.fmt_rate)
+            update = "not run" if args.no_update else bench.cell(bench.attempt(update_cpu_seconds, name), ".3f")
+            grad = bench.attempt(bench.return_gradient, agent, 8, 30)
             grad = grad if isinstance(grad, str) else f"{'yes' if grad[0] else 'NO'}, {grad[1]:.1e}"
-            ep = bench._try(random_episode, agent)
+            ep = bench.attempt(random_episode, agent)
             ep = ep if isinstance(ep, str) else (f"{'yes' if ep['sane'] else 'NO'}, {ep['z_min']:.2f} to "
                                                  f"{ep['z_max']:.2f}, {ep['speed']:.1f}")
             print(f"| {name} | {backend} | {float(agent.brax_env.dt):.3f} | {rate} | {update} | {grad} | {ep} |",

@@ -43,7 +43,7 @@ from dimreturn.rl.train import SEED_AXIS, Train, schedule
 
 
 def slice_add(replay: rb.Replay, row) -> rb.Replay:
-    data = jax.lax.dynamic_update_index_in_dim(replay.data, rb._pack(replay.layout, row), replay.head, 0)
+    data = jax.lax.dynamic_update_index_in_dim(replay.data, rb.pack(replay.layout, row), replay.head, 0)
     return replay.replace(data=data, head=(replay.head + 1) % replay.capacity,
                           size=jnp.minimum(replay.size + 1, replay.capacity))
 

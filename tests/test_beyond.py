@@ -60,10 +60,10 @@ def _end_scores(table: pd.DataFrame, envs, method: str, horizon: int) -> np.ndar
     beyond.final_scores; no diverged seeds in the table)."""
     cols = []
     for env in envs:
-        base = table[(table.env == env) & (table.method == method.split("-")[0])]
+        base = table[(table.env == env) & (table.method == parse_method(method)[0])]
         c_env = scipy.stats.trim_mean(base.pivot(index="seed", columns="step", values="eval_return"), 0.25).max()
         run = table[(table.env == env) & (table.horizon == horizon)
-                    & (table.method == (method if horizon else method.split("-")[0]))]
+                    & (table.method == (method if horizon else parse_method(method)[0]))]
         v = run.pivot(index="seed", columns="step", values="eval_return").to_numpy() / c_env
         assert ag.final_window(v.shape[1]) == 1
         cols.append(v[:, -1])

@@ -13,7 +13,7 @@ import pytest
 
 from dimreturn.campaign import flops
 from dimreturn.analysis import beyond, tidy
-from dimreturn.config import Config
+from dimreturn.config import Config, parse_method
 from dimreturn.campaign.grids import GRIDS
 from dimreturn.rl.models import MODEL_SCOPE
 
@@ -146,9 +146,7 @@ def test_xla_counts_a_scan_body_once():
 
 # ----- one update of a config -----------------------------------------------------------------
 def _smoke(method: str, horizon: int) -> Config:
-    agent, *rest = method.split("-")
-    expansion = {"ce": "critic", "ae": "actor", "retrace": "retrace"}[rest[0]] if rest else "none"
-    model = rest[1] if len(rest) > 1 else None
+    agent, expansion, model = parse_method(method)
     env = "breakout" if agent == "dqn" else "inverted_pendulum"
     return Config(env=env, agent=agent, expansion=expansion, model=model, horizon=horizon, budget="smoke")
 

@@ -385,7 +385,7 @@ def _name(c: Config) -> str:
 
 
 # ----- command line -------------------------------------------------------------------------------
-def _probe_worker(config_dict: dict, send, steps: int | None = None) -> None:
+def probe_worker(config_dict: dict, send, steps: int | None = None) -> None:
     from dimreturn.compile_cache import enable_compilation_cache
 
     try:
@@ -402,7 +402,7 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
     """Probe (``jobs`` at a time, each in its own process) what the table lacks for ``budget``
     (or of ``configs``, in their order). A probe that fails or whose process dies is reported; the
     others go on. ``worker(config dict, connection)`` runs in the probe's process (a test replaces
-    it; default :func:`_probe_worker` with ``steps``, the env steps of a timed segment at most)."""
+    it; default :func:`probe_worker` with ``steps``, the env steps of a timed segment at most)."""
     import functools
 
     from tqdm.auto import tqdm
@@ -418,7 +418,7 @@ def measure_missing(budget: str, table_path: Path, jobs: int = 1, limit: int | N
     else:
         wanted = configs
     todo = [c.to_dict() for c in wanted if kind(c) not in have][:limit]
-    worker = worker or functools.partial(_probe_worker, steps=steps)
+    worker = worker or functools.partial(probe_worker, steps=steps)
     pool = spawned(lambda: todo.pop(0) if todo else None, worker, jobs)
     with tqdm(total=len(todo), desc=f"cost probes @ {budget}", unit="probe") as bar, \
             signals_raise(signal.SIGTERM), contextlib.closing(pool):  # interrupted: no probe outlives the command

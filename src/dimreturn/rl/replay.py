@@ -57,7 +57,7 @@ def _layout(example: Any) -> Layout:
     return Layout(treedef, tuple(tuple(x.shape[1:]) for x in leaves), tuple(np.dtype(x.dtype) for x in leaves))
 
 
-def _pack(layout: Layout, row: Any) -> jax.Array:
+def pack(layout: Layout, row: Any) -> jax.Array:
     """A row pytree (leading axis num_envs) as ``uint32 [num_envs, width]``."""
     leaves = layout.treedef.flatten_up_to(row)
     n = jnp.shape(leaves[0])[0]
@@ -104,7 +104,7 @@ def init(example: Any, capacity: int) -> Replay:
 
 def add(replay: Replay, row: Any) -> Replay:
     """Write one vectorised step (leading axis num_envs) at the head."""
-    data = replay.data.at[replay.head].set(_pack(replay.layout, row))
+    data = replay.data.at[replay.head].set(pack(replay.layout, row))
     cap = replay.capacity
     return replay.replace(data=data, head=(replay.head + 1) % cap, size=jnp.minimum(replay.size + 1, cap))
 
