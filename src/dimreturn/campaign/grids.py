@@ -295,7 +295,9 @@ _QUICK = {
     "sac_main": Scope(cells={
         "inverted_pendulum": {"ce-oracle": QUICK_PLATEAU, "ce-ensemble": QUICK_ENDS, "retrace": QUICK_PLATEAU,
                               "ae-oracle": (0, 1), "ae-ensemble": QUICK_ENDS},
-        "cartpole_swingup": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS}}),
+        "cartpole_swingup": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS},
+        # the campaign's committed cells (CAMPAIGN): Hopper's plain run measures the probes
+        "hopper": {"retrace": QUICK_HORIZONS}}, probes=QUICK_PROBED),
     "dqn_main": Scope(envs=QUICK_DQN_ENVS, horizons=QUICK_ENDS),
     "ddpg_main": Scope(cells={"inverted_pendulum": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS}}),
     "discount": Scope(horizons=(0, 5)),
@@ -303,8 +305,8 @@ _QUICK = {
     # cheapest that has a one-particle counterpart in sac_main, tests Q3's "same returns".
     "sac_particles": Scope(cells={"inverted_pendulum": {"ce-oracle": (0, 1)}}, particles=QUICK_PARTICLES),
     "target_analysis": Scope(envs=("inverted_pendulum",)),
-    # The probed plain runs are the campaign's: none of its records is committed yet.
-    "probes": Scope(envs=(), probes=QUICK_PROBED),
+    # The probed plain runs are the campaign's whose records are committed.
+    "probes": Scope(envs=("hopper",), probes=QUICK_PROBED),
 }
 
 
