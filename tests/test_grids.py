@@ -14,9 +14,10 @@ def keys(configs):
 
 # Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0);
 # quick keeps cells: SAC on IP CE-oracle and Retrace at H 1, 3, 5, 10, the ensembles at 1, 5, AE-oracle
-# at 1; on Cartpole CE-oracle and Retrace at 1, 5.
+# at 1; on Cartpole CE-oracle and Retrace at 1, 5; on Hopper (the campaign's committed cells) Retrace
+# at 1, 3, 5, its baseline with the probes.
 EXPECTED = {
-    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2),
+    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2) + (1 + 3),
     ("sac_main", "smoke"): 1 * (1 + 5 * 1),
     ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 2, ("ddpg_main", "smoke"): 6,
     ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 1 * (1 + 2 * 2),
@@ -26,8 +27,8 @@ EXPECTED = {
     ("discount", "paper"): 3 * (1 + 2 * 6), ("discount", "quick"): 3 * (1 + 2 * 1),
     ("discount", "smoke"): 1 + 2 * 1,
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
-    ("probes", "paper"): 5, ("probes", "quick"): 0, ("probes", "smoke"): 1,
-    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 19 + 5, ("gradients", "smoke"): 2 * 6,
+    ("probes", "paper"): 5, ("probes", "quick"): 1, ("probes", "smoke"): 1,
+    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 23 + 5, ("gradients", "smoke"): 2 * 6,
 }
 
 
@@ -157,15 +158,19 @@ def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with
     assert campaign_configs("smoke") == campaign_configs("paper") == []
     kept = {c.key for g in GRIDS.values() for c in g.configs("quick")}
     assert runs and not {c.key for c in runs} & kept and len(keys(runs)) == len(runs)
-    # Priority: Hopper's baseline first, then its critic expansion; the MinAtar games last.
-    assert (runs[0].env, runs[0].horizon) == ("hopper", 0) and runs[1].method == "sac-ce-oracle"
+    # Priority: Hopper's critic expansion first (its baseline is committed); the MinAtar games last.
+    assert runs[0].env == "hopper" and runs[0].method == "sac-ce-oracle"
     assert [c.env for c in runs if c.discrete][-1] == "space_invaders" and not any(
         c.discrete for c in runs[:len([c for c in runs if not c.discrete])])
     # Every cell of CAMPAIGN, each horizon once; the plain runs of the probed envs carry the
     # budget's probes, nothing else does.
+    def cell(c):
+        return c.env, c.method.split("-", 1)[1] if c.horizon else "none", c.horizon
+
     want = {(env, method if h else "none", h) for grid, env, method, hs in CAMPAIGN for h in hs}
-    have = {(c.env, c.method.split("-", 1)[1] if c.horizon else "none", c.horizon) for c in runs}
-    assert have == want
+    committed = {cell(c) for c in GRIDS["sac_main"].configs("quick") if c.env in QUICK_PROBED}
+    assert committed and committed < want  # the cells whose records are in the quick grids
+    assert {cell(c) for c in runs} == want - committed
     for c in runs:
         assert c.seeds == 3 and c.budget == "quick"
         assert c.probes == (Probes.for_budget("quick") if c.horizon == 0 and c.env in QUICK_PROBED else None)
@@ -216,8 +221,11 @@ def test_smoke_keeps_every_method_code_path():
         assert {c.method for c in grid.configs("smoke")} == {c.method for c in grid.configs("paper")}, name
 
 
-def test_quick_keeps_the_small_envs():
-    assert {c.env for c in GRIDS["sac_main"].configs("quick")} == {"inverted_pendulum", "cartpole_swingup"}
+def test_quick_keeps_the_small_envs_and_the_campaigns_committed_cells():
+    configs = GRIDS["sac_main"].configs("quick")
+    assert {c.env for c in configs} == {"inverted_pendulum", "cartpole_swingup", "hopper"}
+    hopper = sorted((c.method, c.horizon, c.probes is not None) for c in configs if c.env == "hopper")
+    assert hopper == [("sac", 0, True), ("sac-retrace", 1, False), ("sac-retrace", 3, False), ("sac-retrace", 5, False)]
     assert 1 <= len({c.env for c in GRIDS["dqn_main"].configs("quick")}) <= 2
 
 
