@@ -563,3 +563,18 @@ def test_every_page_loads_in_chromium_with_its_figures(built, tmp_path):
             chapter = book.CHAPTER_BY_NAME[file.split("/", 1)[1]]
             assert r["images"] >= len(chapter.figures), f"{file}: {r['images']} images, {len(chapter.figures)} promised"
 
+
+
+def test_gradient_lists_leave_out_an_env_with_only_the_baseline():
+    """The H = 0 baseline belongs to every method's family: an env where a method ran no H > 0
+    gets no line of that method (it would list the baseline's gradient as the method's)."""
+    from dimreturn.analysis import narrative, synthetic
+
+    table = synthetic.learning_curves(envs=("inverted_pendulum", "hopper"), methods=("sac-ae-oracle",),
+                                      horizons=(0, 1, 5), seeds=3, num_evals=6, diverge=False)
+    table = table[(table["env"] == "inverted_pendulum") | (table["horizon"] == 0)]
+    text = narrative.gradients(table, "actor", ["sac-ae-oracle"])
+    assert "InvertedPendulum: peak actor-gradient std H=0:" in text and "H=5:" in text
+    assert "Hopper" not in text
+    only_baseline = narrative.gradients(table[table["horizon"] == 0], "actor", ["sac-ae-oracle"])
+    assert only_baseline == "No actor-gradient statistics in these runs."

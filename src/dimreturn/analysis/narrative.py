@@ -187,7 +187,8 @@ def target_distributions(targets: pd.DataFrame) -> str:
 
 def gradients(curves: pd.DataFrame, kind: str, methods: Sequence[str]) -> str:
     """Per method and env: the largest IQM (over seeds) of the ``kind`` gradient std along
-    training, per H, and its ratio between the longest horizon and H = 0."""
+    training, per H, and its ratio between the longest horizon and H = 0. An env where the
+    method has only the shared H = 0 baseline says nothing of the method and is left out."""
     from dimreturn.analysis import aggregate as ag
 
     lines = []
@@ -197,7 +198,7 @@ def gradients(curves: pd.DataFrame, kind: str, methods: Sequence[str]) -> str:
         for env, d in df.groupby("env", sort=False):
             peak = d.groupby("horizon")["iqm"].max().sort_index()
             peak = peak[np.isfinite(peak)]
-            if peak.empty:
+            if peak.empty or peak.index.max() == 0:
                 continue
             text = ", ".join(f"H={int(h)}: {num(v)}" for h, v in peak.items())
             ratio = ""
