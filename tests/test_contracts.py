@@ -95,14 +95,22 @@ def test_the_one_step_target_bootstraps_from_the_target_value(agent, env_name):
     tr = Train(cfg)
     rs = jax.jit(lambda k: tr.warmup(tr.init(k)))(jax.random.PRNGKey(0))
     state, norm = rs.agent, rs.norm
-    # the online networks moved away from the targets, so that the two cannot be confused
-    state = tr.agent.update(state, rs.model, norm, rs.replay, jax.random.PRNGKey(4), rs.step)[0]
+    # the online networks moved away from the targets (a copy at init), so that the two cannot be confused
+    moved = lambda tree: jax.tree_util.tree_map(lambda x: 1.5 * x + 0.1, tree)  # noqa: E731
+    if agent == "dqn":
+        state = state.replace(online=moved(state.online))
+    else:
+        state = state.replace(params=state.params.replace(critic=moved(state.params.critic)))
     batch = rb.sample(rs.replay, jax.random.PRNGKey(1), 32)
     key = jax.random.PRNGKey(2)
     y, var = tr.agent.critic_target(state, rs.model, norm, batch, key)
     v = tr.agent.target_value(state, norm, batch["next_obs"], key)
     expected = batch["reward"] + cfg.gamma * (1.0 - batch["terminated"]) * v
     np.testing.assert_allclose(np.asarray(y), np.asarray(expected), rtol=1e-6, atol=1e-6)
+    if agent != "dqn":  # the target critic, not the online one
+        a, _ = tr.agent.target_policy(state, norm)(batch["next_obs"], key)
+        online = tr.agent.critic_net.apply(state.params.critic, norm(batch["next_obs"]), a).min(-1)
+        assert not np.allclose(np.asarray(online), np.asarray(tr.agent.target_q(state, norm, batch["next_obs"], a)))
     assert float(jnp.abs(var).max()) == 0.0
     obs = batch["next_obs"]
     if agent == "ddpg":
