@@ -24,11 +24,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dimreturn.rl import checkpoint, replay as rb, train
+from dimreturn.rl import checkpoint, replay as rb
 from dimreturn.rl.checkpoint import Checkpoint
 from dimreturn.config import Config
 from dimreturn.campaign.store import Store
 from dimreturn.campaign.sweep import run_and_store
+from programs import compiled_program
 
 # More intervals than the smoke budget's two, so that a kill lands between checkpoints. The DQN
 # run's replay (32 rows) wraps around; the SAC run's (512 rows) stays partly filled. The SAC run's
@@ -53,7 +54,7 @@ def reference():
 
     def of(config: Config):
         if config.key not in runs:
-            runs[config.key] = train.run(config, progress=False, checkpoints=False)
+            runs[config.key] = compiled_program(config)[1]()  # lowered as the book's kernels lower it
         return runs[config.key]
 
     return of

@@ -17,6 +17,7 @@ from dimreturn.envs.base import EnvState
 from dimreturn.rl import replay as rb
 from dimreturn.rl.probes import CheckpointProbes
 from dimreturn.rl.train import Train
+from programs import compiled_program
 from toy import LinearEnv
 
 HIDDEN = (8,)  # small networks: the finite differences perturb every policy parameter
@@ -228,8 +229,10 @@ def test_a_smoke_run_with_probes_adds_finite_columns_and_trains_on_the_same_numb
     folded out apart), equal to float32 rounding (XLA rounds the larger program's updates
     otherwise, see dimreturn.rl.probes)."""
     probed = Config("inverted_pendulum", budget="smoke", probes=SMOKE)
-    result = Train(probed).run(progress=False)
-    plain = Train(Config("inverted_pendulum", budget="smoke")).run(progress=False)
+    # the book's smoke runs (the probes grid's and sac_main's baseline), lowered as their kernels
+    # lower them: one compile of each in the session's cache
+    result = compiled_program(probed)[1]()
+    plain = compiled_program(Config("inverted_pendulum", budget="smoke"))[1]()
     expected = {"probe_mc_return_mean", "probe_mc_return_var", "probe_model_loss", "probe_model_nll",
                 "probe_model_mse"}
     for model in SMOKE.models:

@@ -182,7 +182,7 @@ class ContinuousAgent:
         if self.expansion == "retrace":
             return self.retrace_target(params, norm, batch, key), jnp.zeros(B)
         if self.expansion != "critic":  # plain SAC/DDPG target, eq:max_ent_critic_loss
-            v = self.value(params, params.target_critic, norm, batch["next_obs"], key)
+            v = self.target_value(state, norm, batch["next_obs"], key)
             y = jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None, 0))(
                 batch["reward"], batch["terminated"], jnp.zeros((B, 0)), jnp.zeros((B, 0), bool), v, self.gamma,
                 jnp.zeros((B, 0)))
@@ -197,7 +197,7 @@ class ContinuousAgent:
             def particle(kp):
                 k_ro, k_v = jax.random.split(kp)
                 ro = rollout(self.model, model, start, obs0, policy, self.horizon, k_ro, done=d0)
-                boot = self.value(params, params.target_critic, norm, ro.obs[-1], k_v)
+                boot = self.target_value(state, norm, ro.obs[-1], k_v)
                 return estimators.expansion_target(r0, d0, ro.rewards, ro.terminated, boot, self.gamma,
                                                    ro.entropies)
             ys = jax.vmap(particle)(jax.random.split(k, self.particles))

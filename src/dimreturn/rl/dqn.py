@@ -265,7 +265,7 @@ class DQNAgent:
         Retrace) from the target network ``state.target``, and their particle variance: zero, one
         rollout per target (:meth:`dimreturn.rl.contracts.Agent.critic_target`). ``model``, ``norm``:
         unused (the oracle has no parameters; observations are fed as they are)."""
-        del model, norm
+        del model
         target = state.target
         B = batch["reward"].shape[0]
         if self.expansion == "retrace":
@@ -279,7 +279,7 @@ class DQNAgent:
             rewards, ended, last_obs = ro.rewards, ro.terminated, ro.obs[:, -1]
         else:  # plain DQN: no model steps
             rewards, ended, last_obs = jnp.zeros((B, 0)), jnp.zeros((B, 0), bool), batch["next_obs"]
-        v_last = self.q_values(target, last_obs).max(-1)  # V(s_{H+1}) = max_a Q'(s_{H+1}, a)
+        v_last = self.target_value(state, norm, last_obs, key)  # V(s_{H+1}) = max_a Q'(s_{H+1}, a)
         y = jax.vmap(estimators.expansion_target, (0, 0, 0, 0, 0, None))(
             batch["reward"], batch["terminated"], rewards, ended, v_last, self.gamma)
         return y, jnp.zeros(B)
