@@ -263,8 +263,9 @@ class DQNAgent:
                       ) -> tuple[jax.Array, jax.Array]:
         """Stop-gradient targets ``[B]`` of the replayed ``(s_0, a_0)`` (windows ``[B, H+1]`` for
         Retrace) from the target network ``state.target``, and their particle variance: zero, one
-        rollout per target (:meth:`dimreturn.rl.contracts.Agent.critic_target`). ``model``, ``norm``:
-        unused (the oracle has no parameters; observations are fed as they are)."""
+        rollout per target (:meth:`dimreturn.rl.contracts.Agent.critic_target`). ``model``: unused (the
+        oracle has no parameters); ``norm`` only passes through to :meth:`target_value`, which feeds
+        observations as they are."""
         del model
         target = state.target
         B = batch["reward"].shape[0]
