@@ -173,7 +173,7 @@ def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with
     assert {cell(c) for c in runs} == want - committed
     for c in runs:
         assert c.seeds == 3 and c.budget == "quick"
-        assert c.probes == (Probes.for_budget("quick") if c.horizon == 0 and c.env in QUICK_PROBED else None)
+        assert c.probes == (Probes.for_budget("quick", c.env) if c.horizon == 0 and c.env in QUICK_PROBED else None)
     # The findings ask for them: the Budgets page's cut lists them (and lists them apart).
     asked = {c.key for cs in cut_cells("quick").values() for c in cs}
     assert keys(runs) <= asked

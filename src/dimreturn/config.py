@@ -258,7 +258,8 @@ class Probes:
     micro_batch: int | None = optional(None)
 
     @classmethod
-    def for_budget(cls, budget: str) -> "Probes":
+    def for_budget(cls, budget: str, env: str | None = None) -> "Probes":
+        """The budget's probes; ``env``: with what that env changes of them (:data:`QUICK_PROBES_BY_ENV`)."""
         # smoke: every = 2, so the first of its two checkpoints skips the probes and the last has them;
         # H = 0 and one multi-step H, as every smoke grid (each H is a rollout of its own in the
         # program: H = 1 added 85 % to its compile)
@@ -268,9 +269,19 @@ class Probes:
         if budget == "quick":  # 10 of the 50 checkpoints (book/measured/costs.md: the probes' cost)
             # micro_batch: back-propagating 256 Hopper states through 30 positional steps at once
             # took more than the machine's 23 GB
-            return cls(samples=64, particles=16, mc_horizon=100, horizons=PAPER_HORIZONS, gradient_batches=4,
+            spec = cls(samples=64, particles=16, mc_horizon=100, horizons=PAPER_HORIZONS, gradient_batches=4,
                        fit_steps=500, chunk=64, every=5, micro_batch=32)
+            return dataclasses.replace(spec, **QUICK_PROBES_BY_ENV.get(env, {}))
         return cls()
+
+
+#: quick: what an env changes of the probes. HalfCheetah's batch is 512 (Hopper's and Walker2d's
+#: 256) and its simulator the slowest to back-propagate through, so at the common spec the actor
+#: gradients of 4 minibatches would take 645 of a probed checkpoint's 757 CPU seconds per seed,
+#: and the run's 10 probed checkpoints 6.3 h of the campaign's 30 job-hours (benchmarks/probes.py,
+#: book/measured/probes.md). One minibatch of 512 states, as many states as two of Hopper's,
+#: takes them to 2.3 h.
+QUICK_PROBES_BY_ENV: Mapping[str, Mapping[str, Any]] = {"halfcheetah": {"gradient_batches": 1}}
 
 
 @dataclass(frozen=True)

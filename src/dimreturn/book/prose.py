@@ -100,13 +100,28 @@ def beyond(part: str, agent: str) -> str:
 def probes(budget: str) -> str:
     """When the probes (:class:`dimreturn.config.Probes`) measure at ``budget``, and where the
     probed runs the figure lacks are listed: the Gradients and Target-variance pages say it."""
-    from dimreturn.config import Probes
+    from dimreturn.analysis.labels import env_label
+    from dimreturn.config import QUICK_PROBES_BY_ENV, Probes
 
-    every = Probes.for_budget(budget).every
-    when = "at every checkpoint of a plain run" if every == 1 else \
-        f"at every {_ordinal(every)} checkpoint of a plain run and at its last"
-    return (f"At the {budget} budget the probes measure {when}. The envs probed are those in the figure; the "
-            "[Budgets](budgets.ipynb) page lists the locomotion campaign's probed runs still to be trained.")
+    spec = Probes.for_budget(budget)
+    when = "at every checkpoint of a plain run" if spec.every == 1 else \
+        f"at every {_ordinal(spec.every)} checkpoint of a plain run and at its last"
+    text = (f"At the {budget} budget the probes measure {when}, the actor-gradient std "
+            f"{_minibatches(spec.gradient_batches)}.")
+    for env in (QUICK_PROBES_BY_ENV if budget == "quick" else {}):
+        own = Probes.for_budget(budget, env)
+        if own.every != spec.every:
+            text += f" On {env_label(env)} they measure at every {_ordinal(own.every)} checkpoint."
+        if own.gradient_batches != spec.gradient_batches:
+            text += (f" On {env_label(env)} the actor-gradient std is {_minibatches(own.gradient_batches)}"
+                     ": its batch is the largest and its simulator the slowest to back-propagate "
+                     "through ([Benchmarks](../book/benchmarks.md#what-a-probed-checkpoint-costs)).")
+    return text + (" The envs probed are those in the figure; the [Budgets](budgets.ipynb) page lists the "
+                   "locomotion campaign's probed runs still to be trained.")
+
+
+def _minibatches(n: int) -> str:
+    return "of one minibatch" if n == 1 else f"averaged over {n} minibatches"
 
 
 def _ordinal(n: int) -> str:

@@ -198,9 +198,9 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
     eval_keys = jax.random.split(jax.random.PRNGKey(1), config.seeds)
     jax.block_until_ready(evaluate((rs, eval_keys)))  # compile (not counted: the run's compile has it)
     probe_alone = None
-    if train.probes is not None:  # the checkpoint's probes alone, compiled apart as the evaluation is
-        probe_alone = jax.jit(train.over_seeds(
-            lambda s: train.probes.measure(train.agent, s.probe, s.agent, s.norm, s.replay)[1]))
+    if train.probes is not None:  # the checkpoint's probes alone, compiled apart as the evaluation is,
+        # and over the seeds as the run measures them: one after the other
+        probe_alone = jax.jit(lambda s: train.measure_probes(s)[1])
         jax.block_until_ready(probe_alone(rs))
     segments_, evals, probed = [], [], []
     due = []  # per segment: whether it ended with the probes (dimreturn.rl.probes.probed)

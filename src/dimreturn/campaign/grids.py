@@ -137,7 +137,7 @@ class Grid:
                             if horizon not in kept:
                                 continue
                             expansion, model = METHODS[method]
-                            probes = Probes.for_budget(budget) if horizon == 0 and env in scope.probes else None
+                            probes = Probes.for_budget(budget, env) if horizon == 0 and env in scope.probes else None
                             c = Config(env=env, agent=agent, expansion=expansion if horizon else "none",
                                        model=model, horizon=horizon,
                                        particles=self.particles_at(budget).get(method, 1) if horizon else 1,

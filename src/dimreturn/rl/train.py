@@ -339,18 +339,21 @@ class Train:
             metrics = {**metrics, **found}
         return rs, metrics
 
-    def _checkpoint_probes(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+    def measure_probes(self, rs: RunnerState) -> tuple[RunnerState, dict]:
         """Q4 and Q5: the expansion's targets and gradients at this checkpoint, of all seeds, one
         seed after the other (``lax.map``: the probes' rollouts of every H through the simulator
-        would hold every seed's memory at once under ``vmap``). The seeds step in lockstep, so
-        the interval just ended is seed 0's; the test is outside the seeds' loop, so ``lax.cond``
-        skips the probes' computation where they are not due."""
+        would hold every seed's memory at once under ``vmap``)."""
+        probe, found = jax.lax.map(
+            lambda s: self.probes.measure(self.agent, s.probe, s.agent, s.norm, s.replay), rs)
+        return rs.replace(probe=probe), found
+
+    def _checkpoint_probes(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        """:meth:`measure_probes` where :func:`dimreturn.rl.probes.probed` says they are due. The
+        seeds step in lockstep, so the interval just ended is seed 0's; the test is outside the
+        seeds' loop, so ``lax.cond`` skips the probes' computation where they are not due."""
         from dimreturn.rl.probes import probed
 
-        def measure(rs):
-            probe, found = jax.lax.map(
-                lambda s: self.probes.measure(self.agent, s.probe, s.agent, s.norm, s.replay), rs)
-            return rs.replace(probe=probe), found
+        measure = self.measure_probes
 
         def skip(rs):
             shapes = jax.eval_shape(measure, rs)[1]
