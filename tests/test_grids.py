@@ -15,12 +15,13 @@ def keys(configs):
 # Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0);
 # quick keeps cells: SAC on IP CE-oracle and Retrace at H 1, 3, 5, 10, the ensembles at 1, 5, AE-oracle
 # at 1; on Cartpole CE-oracle and Retrace at 1, 5; on Hopper (the campaign's committed cells) Retrace
-# at 1, 3, 5 and CE-NN at 1, its baseline with the probes.
+# at 1, 3, 5 and CE-NN at 1, its baseline with the probes. DQN on Breakout and Asterix (the campaign's
+# committed game) at 0, 1, 5.
 EXPECTED = {
     ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2) + (1 + 3 + 1),
     ("sac_main", "smoke"): 1 * (1 + 5 * 1),
     ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 2, ("ddpg_main", "smoke"): 6,
-    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 1 * (1 + 2 * 2),
+    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 2 * (1 + 2 * 2),
     ("dqn_main", "smoke"): 2 * (1 + 2 * 1),
     ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 2,
     ("sac_particles", "smoke"): 1 + 2 * 1,
@@ -168,7 +169,8 @@ def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with
         return c.env, c.method.split("-", 1)[1] if c.horizon else "none", c.horizon
 
     want = {(env, method if h else "none", h) for grid, env, method, hs in CAMPAIGN for h in hs}
-    committed = {cell(c) for c in GRIDS["sac_main"].configs("quick") if c.env in QUICK_PROBED}
+    games = {env for _, env, _, _ in CAMPAIGN}
+    committed = {cell(c) for name in ("sac_main", "dqn_main") for c in GRIDS[name].configs("quick") if c.env in games}
     assert committed and committed < want  # the cells whose records are in the quick grids
     assert {cell(c) for c in runs} == want - committed
     for c in runs:
@@ -227,7 +229,7 @@ def test_quick_keeps_the_small_envs_and_the_campaigns_committed_cells():
     hopper = sorted((c.method, c.horizon, c.probes is not None) for c in configs if c.env == "hopper")
     assert hopper == [("sac", 0, True), ("sac-ce-ensemble", 1, False), ("sac-retrace", 1, False),
                       ("sac-retrace", 3, False), ("sac-retrace", 5, False)]
-    assert 1 <= len({c.env for c in GRIDS["dqn_main"].configs("quick")}) <= 2
+    assert {c.env for c in GRIDS["dqn_main"].configs("quick")} == {"breakout", "asterix"}
 
 
 def test_dropped_says_what_a_budget_leaves_out():
