@@ -13,8 +13,7 @@ from dimreturn.rl.train import Train
 
 def compiled_program(config: Config):
     """The run's ``start`` and ``advance`` executables (``Train.compile``) and a
-    ``run(keys=None)`` that executes the whole schedule into a RunResult, from the seeds'
-    fixed keys or from ``keys`` (one per seed).
+    ``run()`` that executes the whole schedule from the seeds' fixed keys into a RunResult.
 
     Traced from empty in-memory caches, as a fresh process (a notebook's kernel) traces it: the
     lowering shares a nested ``jit`` between its call sites by the identity of its traced jaxpr,
@@ -25,4 +24,4 @@ def compiled_program(config: Config):
     tr = Train(config)
     keys = tr.keys()
     executables = tr.compile(keys)
-    return tr, lambda other=None: tr.execute(executables, keys if other is None else other)[1]
+    return tr, lambda: tr.execute(executables, keys)[1]

@@ -12,7 +12,6 @@ from dimreturn.rl.ensemble import (COMPOUNDING_HORIZONS, Ensemble, Holdout, gaus
                                 open_loop_error, soft_bound, training_objective)
 from dimreturn.rl.models import Oracle
 from dimreturn.rl.train import Train
-from programs import compiled_program
 from toy import LinearEnv
 
 ENSEMBLE_COLUMNS = ["model_loss", "model_nll", "model_mse"] + [f"compounding_error_h{h}" for h in COMPOUNDING_HORIZONS]
@@ -135,23 +134,20 @@ def test_linear_system_trained_in_loop_and_oracle_compounding_error_is_zero():
 def test_smoke_runs_with_the_ensemble(agent, expansion):
     """CE and AE with the ensemble (SAC-CE: the test above) finish with finite metrics, and a
     seed's curves depend on its key alone: rerunning the compiled program with the seeds'
-    keys swapped swaps their tables exactly (one compile serves both runs). On InvertedPendulum,
-    where these programs are the book's smoke runs (one compile in the session's cache for both)."""
+    keys swapped swaps their tables exactly (one compile serves both runs)."""
     cfg = Config("inverted_pendulum", agent=agent, expansion=expansion, horizon=3, model="ensemble", budget="smoke")
-    tr, run = compiled_program(cfg)
-    keys = tr.keys()
+    tr = Train(cfg, env=LinearEnv(limit=float("inf")))
+    keys = seed_keys(cfg.seeds)
+    executables = tr.compile(keys)
 
     def table(k):
-        res = run(k)
+        _, res = run_compiled(tr, executables, k)
         assert not res.diverged
         return res.metrics
 
     m = table(keys)
     assert len(m) == cfg.seeds * cfg.num_evals
-    # The compounding error at H > 1 is NaN here: the smoke run's held-out rows hold no window of
-    # that many steps within one InvertedPendulum episode (its H-step windows: the linear system above).
-    cols = ["eval_return", "critic_loss", "actor_loss", "model_loss", "model_nll", "model_mse",
-            "compounding_error_h1"]
+    cols = ["eval_return", "critic_loss", "actor_loss"] + ENSEMBLE_COLUMNS
     assert np.isfinite(m[cols].to_numpy()).all(), m[cols]
     swapped = table(keys[::-1])
     for s in range(cfg.seeds):
