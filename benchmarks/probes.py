@@ -69,7 +69,7 @@ def main() -> None:
         p.add_argument("--" + name.replace("_", "-"), type=kind, nargs="+" if plural else None)
     args = p.parse_args()
 
-    from dimreturn.rl.probes import probed
+    from dimreturn.rl.probes import CheckpointProbes, probed
     from dimreturn.rl.train import Train
 
     spec = Probes.for_budget(args.budget, args.env)
@@ -98,8 +98,10 @@ def main() -> None:
             return cp.targets(agent, s.agent, params, s.norm, batch, key)
         return f
 
-    mc_probes = Train(dataclasses.replace(config, probes=dataclasses.replace(spec, horizons=(0,)))).probes
-    parts = {"fit": fit, "gradients": gradients, "targets": targets_of(probes), "mc": targets_of(mc_probes)}
+    parts = {"fit": fit, "gradients": gradients, "targets": targets_of(probes)}
+    if "mc" in args.parts:  # the same probes with the CE part at H = 0 only
+        no_ce = dataclasses.replace(config, probes=dataclasses.replace(spec, horizons=(0,)))
+        parts["mc"] = targets_of(CheckpointProbes(no_ce, train.env, train.schedule))
     full = Probes.for_budget(args.budget, args.env)  # what the budget's run of this env measures
     print(f"<!-- benchmarks/probes.py {' '.join(sys.argv[1:])}: one seed, jax {jax.__version__}, "
           f"{jax.devices()[0].platform}; timed {spec}; scaled to the {args.budget} run's {full} -->")
@@ -118,7 +120,7 @@ def main() -> None:
     if not {"gradients", "targets"} <= set(scaled):
         return
     # The run's probes in hours: at the env's spec, and at the budget's common one where the env changes it.
-    schedule = Train(dataclasses.replace(config, probes=full)).schedule
+    schedule = train.schedule  # the probes do not change the run's schedule
     seeds = Config(args.env, agent="sac", budget=args.budget).seeds
     common = Probes.for_budget(args.budget)
     for label, target in [(f"{args.env}'s spec", full)] + ([("the common spec", common)] if common != full else []):

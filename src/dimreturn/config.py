@@ -266,7 +266,7 @@ class Probes:
         if budget == "smoke":
             return cls(samples=4, particles=4, mc_horizon=8, horizons=(0, 3), gradient_batches=1, fit_steps=4,
                        chunk=4, every=2, micro_batch=8)
-        if budget == "quick":  # 10 of the 50 checkpoints (book/measured/costs.md: the probes' cost)
+        if budget == "quick":  # 10 of the 50 checkpoints (book/measured/probes.md: what each costs)
             # micro_batch: back-propagating 256 Hopper states through 30 positional steps at once
             # took more than the machine's 23 GB
             spec = cls(samples=64, particles=16, mc_horizon=100, horizons=PAPER_HORIZONS, gradient_batches=4,
