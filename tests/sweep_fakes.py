@@ -47,6 +47,50 @@ def slow_run(config: Config, progress: bool = True) -> RunResult:
     return FakeRun(os.environ["SWEEP_FAKES_MARKERS"], seconds=600)(config, progress)
 
 
+def _xla_loop():
+    """A compiled XLA loop ``loop(n)`` of ``n`` iterations (ten microseconds or more each), never
+    returning to Python meanwhile; and ``start(key)`` leaves the run's marker in ``$SWEEP_FAKES_MARKERS``."""
+    import jax
+    import jax.numpy as jnp
+
+    jitted = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, x: jnp.sin(x) + 1e-3, x))
+    x = jnp.ones(1000)
+    jitted(x, 1).block_until_ready()  # compiled before the marker: the marker means "inside the computation"
+
+    def start(key: str) -> None:
+        Path(os.environ["SWEEP_FAKES_MARKERS"]).mkdir(parents=True, exist_ok=True)
+        (Path(os.environ["SWEEP_FAKES_MARKERS"]) / f"{key}.{os.getpid()}.start").touch()
+
+    return (lambda n: jitted(x, n)), start
+
+
+def xla_bound_run(config: Config, progress: bool = True) -> RunResult:
+    """A run that spends hours inside one XLA computation (as a probed HalfCheetah interval spends
+    minutes), its main thread never returning to Python meanwhile."""
+    loop, start = _xla_loop()
+    pending = loop(2**31 - 1)
+    start(config.key)
+    np.asarray(pending)
+    return fake_result(config)
+
+
+def thread_bound_run(config: Config, progress: bool = True) -> RunResult:
+    """A run whose main thread waits in Python while a thread of its own spends hours inside XLA
+    (as JAX's compile of a large program does)."""
+    import threading
+
+    loop, start = _xla_loop()
+
+    def busy() -> None:
+        while True:  # hours in all, inside XLA but for a moment between calls
+            np.asarray(loop(2**24))
+
+    threading.Thread(target=busy).start()  # not a daemon: the interpreter's exit waits for it
+    start(config.key)
+    threading.Event().wait()  # as JAX waits for its compile (a Thread.join interrupted would forget the thread)
+    return fake_result(config)
+
+
 def hours_estimate(config: Config) -> Estimate | None:
     """A fake cost table: horizon + 1 hours per run, a tenth of it compiling; actor expansion
     has no estimate."""

@@ -279,6 +279,44 @@ def test_an_interrupted_sweep_leaves_no_worker_running(tmp_path, signum):
         sweeper.wait()
 
 
+@pytest.mark.parametrize("run_fn, stuck", [("xla_bound_run", True), ("thread_bound_run", False)],
+                         ids=["main-thread-in-xla", "xla-on-another-thread"])
+def test_a_sweep_busy_in_one_long_xla_computation_ends_soon_after_sigterm(tmp_path, run_fn, stuck):
+    # --jobs 1 trains in the sweep's own process. With the main thread inside XLA, Python cannot
+    # run the signal's handler until the computation returns (hours here); with XLA busy on
+    # another thread (JAX's compile), the handler runs, but the interpreter's exit would wait for
+    # that thread and then crash tearing down XLA under it.
+    from dimreturn.campaign.processes import STUCK_AFTER_S
+
+    env = {**os.environ, "SWEEP_FAKES_MARKERS": str(tmp_path / "m"),
+           "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-m", "dimreturn.cli", "sweep", "sac_main", "--budget", "smoke", "--horizons", "0",
+           "--jobs", "1", "--results", str(tmp_path / "r"), "--no-jax-cache",
+           "--run-fn", f"sweep_fakes:{run_fn}", "--estimate-fn", "sweep_fakes:hours_estimate"]
+    sweeper = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: any((tmp_path / "m").glob("*.start")), sweeper, timeout=180)
+        time.sleep(1.0)  # well inside the computation
+        sent = time.monotonic()
+        os.kill(sweeper.pid, signal.SIGTERM)
+        output, _ = sweeper.communicate(timeout=STUCK_AFTER_S + 50)
+        took = time.monotonic() - sent
+        assert sweeper.returncode == 128 + signal.SIGTERM, output
+        if stuck:
+            assert STUCK_AFTER_S <= took < STUCK_AFTER_S + 50, took
+            assert "interrupted (SIGTERM), but still running: inside a compile" in output, output
+        else:
+            assert took < STUCK_AFTER_S, took
+            assert "interrupted; what finished is stored, the same sweep resumes" in output, output
+        baseline = GRIDS["sac_main"].configs("smoke", horizons=[0])[0]
+        assert not Store(tmp_path / "r").has(baseline) and session_processes(sweeper.pid) == []
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(sweeper.pid, signal.SIGKILL)
+        sweeper.wait()
+
+
 INTERRUPTED_SCRIPT = """
 import os, signal, sys, threading, time
 from pathlib import Path

@@ -19,10 +19,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
+import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NoReturn, Sequence
 
 from dimreturn.config import AGENTS, BUDGET_NAMES, ENVS, EXPANSIONS, MODELS, describe
 
@@ -513,8 +515,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     parsers = {name: mount(sub) for name, (mount, _) in COMMANDS.items()}
     args = parser.parse_args(argv)
-    return COMMANDS[args.command][1](args, parsers[args.command])
+    from dimreturn.campaign.processes import ends_when_stuck, signals_raise
+
+    with signals_raise(signal.SIGINT, signal.SIGTERM), ends_when_stuck(lambda signum: _stuck(args.command, signum)):
+        try:
+            return COMMANDS[args.command][1](args, parsers[args.command])
+        except KeyboardInterrupt as interrupt:  # SIGINT or SIGTERM, for a command that says nothing of its own (run)
+            print(f"dimreturn {args.command}: interrupted", file=sys.stderr)
+            return getattr(interrupt, "status", 130)
+
+
+def _stuck(command: str, signum: int) -> str:
+    """What a command says when ended by :func:`~dimreturn.campaign.processes.ends_when_stuck`."""
+    return (f"dimreturn {command}: interrupted ({signal.Signals(signum).name}), but still running: inside a "
+            f"compile or an interval of training, which cannot stop early; ended without waiting for it: "
+            f"what finished is stored, and the same command resumes from its runs' last checkpoints")
+
+
+def entry(argv: Sequence[str] | None = None) -> NoReturn:
+    """The command line (``dimreturn``, ``python -m dimreturn.cli``): :func:`main`, then exit with
+    its status. An interrupted command (130, 143) exits without the interpreter's teardown, which
+    would first wait for a compile XLA runs on a thread of its own (minutes, for a locomotion
+    task's program) and then crash tearing down the runtime under it (exit status 139)."""
+    status = main(argv)
+    if status in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        sys.stdout.flush(), sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

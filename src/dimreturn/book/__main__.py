@@ -2,6 +2,6 @@
 
 import sys
 
-from dimreturn.cli import main
+from dimreturn.cli import entry
 
-sys.exit(main(["book", *sys.argv[1:]]))
+entry(["book", *sys.argv[1:]])
