@@ -706,12 +706,24 @@ def test_a_preempted_cluster_task_is_requeued_as_the_same_config():
     assert again.function is task and again.args == (config,) and again.kwargs == {}
 
 
-def test_a_stored_record_names_the_load_of_the_machine_as_its_run_started(tmp_path):
-    outcome = sweep_module.run_and_store(SMOKE[0], tmp_path / "r", run_fn=FakeRun(str(tmp_path / "m")),
+def test_a_stored_record_names_the_load_of_the_machine_as_its_run_started_and_over_the_run(tmp_path, monkeypatch):
+    from dimreturn.campaign import provenance
+
+    calls = []  # the machine at load 1 as the run starts, at load 5 from then on
+
+    def getloadavg():
+        calls.append(None)
+        return (1.0 if len(calls) == 1 else 5.0, 0.0, 0.0)
+
+    monkeypatch.setattr(provenance.os, "getloadavg", getloadavg)
+    monkeypatch.setattr(provenance, "load_during", functools.partial(provenance.load_during, every_s=0.05))
+    outcome = sweep_module.run_and_store(SMOKE[0], tmp_path / "r", run_fn=FakeRun(str(tmp_path / "m"), seconds=0.5),
                                          compilation_cache=False)
     assert outcome.status == "done"
-    load = Store(tmp_path / "r").provenance(SMOKE[0])["load_before"]
-    assert isinstance(load, float) and load >= 0.0
+    stored = Store(tmp_path / "r").provenance(SMOKE[0])
+    # (1 + 5 k) / (k + 1) for k samples after the start: 3 with the end's alone, more with any during the run
+    assert stored["load_before"] == 1.0 and 3.0 < stored["load_mean"] < 5.0, stored["load_mean"]
+    assert stored["load_mean"] == (1.0 + 5.0 * (len(calls) - 1)) / len(calls)
 
 
 def test_a_new_record_states_the_cpu_instruction_set_and_xla_settings_it_was_computed_with(tmp_path, monkeypatch):

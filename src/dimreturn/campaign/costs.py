@@ -453,13 +453,15 @@ def stored_runs(results: str | os.PathLike, budget: str) -> list[tuple[Config, f
     return runs
 
 
-def _load_before(record: Path) -> str:
-    """The machine's 1-minute load average as the record's run started, as its provenance has it."""
+def _load(record: Path) -> str:
+    """The machine's 1-minute load average as the record's run started and its mean over the run,
+    as its provenance has them ("not recorded" for records older than either)."""
     try:
-        load = json.loads((record / "provenance.json").read_text()).get("load_before")
+        prov = json.loads((record / "provenance.json").read_text())
     except (OSError, ValueError):
-        load = None
-    return "not recorded" if load is None else f"{float(load):.1f}"
+        prov = {}
+    return " / ".join("not recorded" if prov.get(k) is None else f"{float(prov[k]):.1f}"
+                      for k in ("load_before", "load_mean"))
 
 
 def plan_hours(configs: Sequence[Config], table: CostTable, jobs: int) -> tuple[float, float, list[Config]]:
@@ -511,10 +513,12 @@ def report(budget: str, table: CostTable, results: str | os.PathLike | None) -> 
             lines += ["", f"Estimates against {len(rows)} whole runs of `{results}` (compile + run, wall-clock): "
                       f"median absolute error {statistics.median(errors):.0%}, largest {max(errors):.0%}. A run made "
                       "while the machine ran more processes than it has cores takes longer than its estimate; "
-                      "the load average as the run started is in its provenance where it was recorded.", "",
-                      "| run | estimate | estimated s | measured s | error | load before |", "|---|---|---|---|---|---|"]
+                      "its provenance has the load average as the run started and, for runs stored since "
+                      "it was recorded, its mean over the run.", "",
+                      "| run | estimate | estimated s | measured s | error | load before / mean |",
+                      "|---|---|---|---|---|---|"]
             for r in rows:
-                load = _load_before(store.root / r["key"])
+                load = _load(store.root / r["key"])
                 lines.append(f"| {r['name']} | {r['source']} | {r['compile_est'] + r['run_est']:.0f} "
                              f"| {r['compile'] + r['run']:.0f} | {r['error']:+.0%} | {load} |")
     return "\n".join(lines) + "\n"

@@ -7,6 +7,7 @@ The results store writes it into each record's ``provenance.json``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -14,10 +15,11 @@ import platform
 import socket
 import subprocess
 import sys
+import threading
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 #: Packages whose versions decide a result.
 PACKAGES = ("dimreturn", "jax", "jaxlib", "brax", "gymnax", "flax", "optax", "numpy", "mujoco")
@@ -172,3 +174,28 @@ def slurm_job() -> str | None:
     if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
         return f"{env['SLURM_ARRAY_JOB_ID']}_{env['SLURM_ARRAY_TASK_ID']}"
     return env.get("SLURM_JOB_ID")
+
+
+@contextlib.contextmanager
+def load_during(every_s: float = 30.0) -> Iterator[dict[str, float]]:
+    """Within: the machine's 1-minute load average as the block starts (``load_before``); once it
+    has ended, also its mean over the block, sampled every ``every_s`` seconds and at both ends
+    (``load_mean``). For the cost report: a run that started on a quiet machine and was crowded
+    later shows it in the mean only."""
+    load = {"load_before": os.getloadavg()[0]}
+    samples = [load["load_before"]]
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(every_s):
+            samples.append(os.getloadavg()[0])
+
+    sampler = threading.Thread(target=sample, name="dimreturn-load", daemon=True)
+    sampler.start()
+    try:
+        yield load
+    finally:
+        stop.set()
+        sampler.join()
+        samples.append(os.getloadavg()[0])
+        load["load_mean"] = sum(samples) / len(samples)

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import os
 import re
 import signal
 import subprocess
@@ -139,12 +138,12 @@ def run_and_store(config: Config, results: str | Path, run_fn: RunFn | None = No
                 return Outcome(config.key, describe(config), "stored")
             if compilation_cache is not False:
                 enable_compilation_cache(None if compilation_cache in (None, True) else compilation_cache)
-            load_before = os.getloadavg()[0]  # the cost report tells runs made on a crowded machine
-            result = (run_fn or train_run)(config, progress=progress)
+            with provenance.load_during() as load:  # the cost report tells runs made on a crowded machine
+                result = (run_fn or train_run)(config, progress=progress)
             if result.config.key != config.key:
                 raise ValueError(f"the run function returned a result for config {result.config.key}, "
                                  f"not {config.key}")
-            store.save(result, {**provenance.collect(config.compiler_options), "load_before": load_before})
+            store.save(result, {**provenance.collect(config.compiler_options), **load})
         checkpoint.remove(config)
     except Exception as error:
         return _failed(store, config, error)
