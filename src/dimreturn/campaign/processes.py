@@ -143,14 +143,11 @@ def ends_when_stuck(said: Callable[[int], str], stuck_after_s: float = STUCK_AFT
         return
     receive, send = socket.socketpair()
     send.setblocking(False)
-    try:
-        previous = signal.set_wakeup_fd(send.fileno(), warn_on_full_buffer=False)
-    except ValueError:
-        previous = None
-    if previous != -1:  # another wakeup fd is in use (or none could be set): leave it alone
-        if previous is not None:
-            signal.set_wakeup_fd(previous)
-        receive.close(), send.close()
+    previous = signal.set_wakeup_fd(send.fileno(), warn_on_full_buffer=False)
+    if previous != -1:  # another wakeup fd is in use (an event loop's): leave it alone
+        signal.set_wakeup_fd(previous)
+        receive.close()
+        send.close()
         yield
         return
     done = threading.Event()
