@@ -84,9 +84,9 @@ def main(argv=None) -> None:
     parser.add_argument("--isa", nargs="+", default=["none", "AVX2"],
                         help="'none' (this host's) or values of --xla_cpu_max_isa (SSE4_2, AVX, AVX2, AVX512, ...)")
     args = parser.parse_args(argv)
-    from dimreturn.campaign import provenance
+    from dimreturn import machine
 
-    here = provenance.cpu_model()
+    here = machine.cpu_model()
     print(f"<!-- benchmarks/reproduce.py {' '.join(argv or sys.argv[1:])}; this host: {here}, "
           f"{platform.machine()}, {time.strftime('%Y-%m-%d')} -->")
     print("| record | committed on | instruction set here | bit-identical | first differing step (largest relative "

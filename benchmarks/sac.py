@@ -300,7 +300,7 @@ def _flops(jitted, *args) -> float:
 def machine() -> dict:
     import jax
 
-    from dimreturn.campaign.provenance import cpu_model, git_state
+    from dimreturn.machine import cpu_model, git_state
 
     return dict(platform=platform.platform(), cpu=cpu_model(), cores=os.cpu_count(), device=str(jax.devices()[0]),
                 load_before=os.getloadavg()[0], jax=jax.__version__, code=git_state())

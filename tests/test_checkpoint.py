@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -24,6 +25,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from dimreturn import machine
 from dimreturn.rl import checkpoint, replay as rb
 from dimreturn.rl.checkpoint import Checkpoint
 from dimreturn.config import Config
@@ -126,7 +128,9 @@ def test_a_run_killed_at_a_random_moment_resumes_bit_identical(tmp_path, referen
     stored = run.finish()
     assert_same_record(stored, ref)
     assert stored.attempts == 2 and "not resumed" not in run.log.read_text()
-    assert Store(run.results).provenance(config)["attempts"] == 2
+    prov = Store(run.results).provenance(config)
+    assert prov["attempts"] == 2  # both attempts on this machine:
+    assert prov["attempts_on"] == stored.attempts_on == [machine.summary()] * 2
     assert not run.file.parent.exists()  # removed once the record was stored
 
 
@@ -170,6 +174,27 @@ def test_a_checkpoint_reads_back_bit_for_bit_with_the_replay_trimmed(tmp_path):
         assert a.dtype == b.dtype and np.array_equal(a, b)
     np.testing.assert_array_equal(saved.history[0]["eval_return"], history[0]["eval_return"])
     assert (saved.compile_s, saved.run_s, saved.attempts) == (2.0, 3.0, 1)
+    assert saved.attempts_on == [machine.summary()] * 2  # the saved attempt's machine, then this one's
+
+
+def test_a_checkpoint_resumed_on_another_cpu_says_so_and_names_both_machines(tmp_path, monkeypatch):
+    state = _state(rows=2)
+    history = [{"step": np.array([2, 2])}]
+    here = machine.summary()
+    elsewhere = {**here, "cpu": "AMD EPYC", "flags_sha256": "0" * 16}
+    monkeypatch.setattr(machine, "summary", lambda: elsewhere)
+    Checkpoint(tmp_path / "run", {"key": "a"}).save(state, history, compile_s=1.0, run_s=1.0, attempts=1)
+    monkeypatch.setattr(machine, "summary", lambda: here)
+    resumed = Checkpoint(tmp_path / "run", {"key": "a"})
+    with pytest.warns(UserWarning, match="written on AMD EPYC and resumes on .*not be bit-identical"):
+        saved = resumed.load(jax.eval_shape(lambda: state))
+    assert saved.attempts == 1 and saved.attempts_on == [elsewhere, here]
+    # Saved again and resumed on this machine: every attempt stays listed, without a warning.
+    resumed.save(saved.state, history, compile_s=1.0, run_s=2.0, attempts=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = Checkpoint(tmp_path / "run", {"key": "a"}).load(jax.eval_shape(lambda: state))
+    assert again.attempts_on == [elsewhere, here, here]
 
 
 def test_a_checkpoint_of_another_run_or_code_is_removed_not_resumed(tmp_path):
@@ -242,3 +267,27 @@ def test_the_code_fingerprint_covers_training_and_not_the_analysis(tmp_path, mon
     assert digest() == before
     (copy / "rl" / "estimators.py").write_text((copy / "rl" / "estimators.py").read_text() + "\n# x\n")
     assert digest() != before
+
+
+def test_the_checkpoints_command_lists_how_far_each_run_got_and_whether_this_code_resumes_it(tmp_path, capsys):
+    from dimreturn import cli
+
+    config = Config("inverted_pendulum", budget="smoke")
+    history = [{"step": np.array([48, 48])}]
+    Checkpoint(checkpoint.directory(config, root=tmp_path), checkpoint.fingerprint(config)).save(
+        _state(rows=2), history, compile_s=1.0, run_s=7200.0, attempts=1)
+    stale = dict(checkpoint.fingerprint(config), source="0" * 64)
+    Checkpoint(tmp_path / "0123456789abcdef", {**stale, "key": "0123456789abcdef"}).save(
+        _state(rows=2), history, compile_s=1.0, run_s=60.0, attempts=1)
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / checkpoint.FILE).write_bytes(b"not a checkpoint")
+
+    assert cli.main(["checkpoints", "--root", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"3 checkpoints under {tmp_path}"
+    ours = next(line for line in lines if config.key in line)
+    assert f"@ smoke: 1/{config.num_evals} intervals, step 48, 2.00 h over 1 attempt(s)" in ours
+    assert f"on {machine.cpu_model()}" in ours and ours.endswith("resumed by this code")
+    other = next(line for line in lines if "0123456789abcdef" in line)
+    assert "a config no grid has" in other and other.endswith("not resumed by this code (differs in source)")
+    assert any(line.startswith("  broken: does not read back") for line in lines)

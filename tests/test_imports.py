@@ -110,7 +110,7 @@ def test_training_and_sweeping_import_no_analysis_library(tmp_path):
 
 
 #: The floors, bottom first: a module may import its own floor and the floors below.
-FLOORS = (("dimreturn.config", "dimreturn.files", "dimreturn.compile_cache", "dimreturn.envs"),
+FLOORS = (("dimreturn.config", "dimreturn.files", "dimreturn.machine", "dimreturn.compile_cache", "dimreturn.envs"),
           ("dimreturn.rl",), ("dimreturn.campaign",), ("dimreturn.analysis",), ("dimreturn.book", "dimreturn.cli"))
 
 

@@ -1,5 +1,5 @@
 """``dimreturn`` command line: ``run`` one config, ``sweep`` a named grid, ``book`` the whole book;
-``costs`` and ``flops``, the measured tables the plan reads.
+``costs`` and ``flops``, the measured tables the plan reads; ``checkpoints``, the unfinished runs.
 
 The one entry point: ``python -m dimreturn.book ARGS`` (``make book``) is ``dimreturn book ARGS``. ``sweep`` and
 ``book`` share their options for the results store, the executor and the plan
@@ -504,10 +504,48 @@ def flops_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     return 0
 
 
+def add_checkpoints_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("checkpoints", help="list the checkpoints of unfinished runs (dimreturn.rl.checkpoint): "
+                              "how far each got, where it ran, whether this code resumes it")
+    p.add_argument("--root", default=None, help="the checkpoint root (default: $DIMRETURN_CHECKPOINTS, else "
+                   "~/.cache/dimreturn/checkpoints)")
+    return p
+
+
+def checkpoints_main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """One line per checkpoint of :func:`~dimreturn.rl.checkpoint.listing`, with the run's label
+    where a grid (or the campaign) at some budget has its key."""
+    del parser
+    from dimreturn.campaign.grids import GRIDS, campaign_configs
+    from dimreturn.rl import checkpoint
+
+    known = {c.key: c for b in BUDGET_NAMES for c in [*campaign_configs(b), *(c for g in GRIDS.values()
+                                                                              for c in g.configs(b))]}
+    root = checkpoint.default_root() if args.root is None else Path(args.root)
+    if root is None:
+        print(f"checkpointing is off (${checkpoint.ROOT_ENV}=off)")
+        return 0
+    rows = checkpoint.listing(root)
+    print(f"{len(rows)} checkpoint{'s' * (len(rows) != 1)} under {root}")
+    for r in rows:
+        if "error" in r:
+            print(f"  {r['name']}: does not read back ({r['error']}); a run would discard it")
+            continue
+        config = known.get(r["key"])
+        label = f"{describe(config)} @ {config.budget}" if config else f"{r['name']} (a config no grid has)"
+        share = f"{r['interval']}/{config.num_evals} intervals" if config else f"{r['interval']} intervals"
+        last = (r["attempts_on"] or [{}])[-1]
+        resumes = "resumed by this code" if not r["differs"] else f"not resumed by this code (differs in {', '.join(r['differs'])})"
+        print(f"  {label}: {share}, step {r['step']:,}, {r['run_s'] / 3600:.2f} h over "
+              f"{r['attempts']} attempt(s), saved {r['saved']} on {last.get('cpu', '?')} at commit "
+              f"{(last.get('commit') or '?')[:10]}; {r['bytes'] / 1e6:.0f} MB; {resumes}")
+    return 0
+
+
 #: Each command: (mount its parser on the subparsers, run it with the parsed arguments and its parser).
 COMMANDS = {"run": (add_run_parser, run_main), "sweep": (add_sweep_parser, sweep_main),
             "book": (add_book_parser, book_main), "costs": (add_costs_parser, costs_main),
-            "flops": (add_flops_parser, flops_main)}
+            "flops": (add_flops_parser, flops_main), "checkpoints": (add_checkpoints_parser, checkpoints_main)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -163,11 +163,11 @@ def device_label(platform: str, kind: str) -> str:
 def _machine() -> dict:
     import jax
 
-    from dimreturn.campaign import provenance
+    from dimreturn import machine
 
-    git = provenance.git_state()
+    git = machine.git_state()
     first = jax.devices()[0]
-    return dict(cpu=provenance.cpu_model(), cores=os.cpu_count(), device=device_label(first.platform, first.device_kind),
+    return dict(cpu=machine.cpu_model(), cores=os.cpu_count(), device=device_label(first.platform, first.device_kind),
                 load_before=os.getloadavg()[0],
                 code=git["commit"], dirty=git["dirty"],
                 date=datetime.now(timezone.utc).isoformat(timespec="seconds"))

@@ -5,7 +5,8 @@
     root/<key>/config.json        the canonical config (Config.to_dict)
     root/<key>/metrics.parquet    tidy curves: seed, step, one column per metric
     root/<key>/provenance.json    key, schema version, budget, timings, attempts (processes
-                                  the run took, see dimreturn.rl.checkpoint), seed fates, code
+                                  the run took, see dimreturn.rl.checkpoint, and for a resumed
+                                  run the machine of each in attempts_on), seed fates, code
                                   version, packages, device, CPU instruction set and XLA
                                   settings (see dimreturn.campaign.provenance), the
                                   load average as the run started (sweep.run_and_store)
@@ -157,7 +158,7 @@ class Store:
         return RunResult(config=record["config"], metrics=record["metrics"],
                          seeds=[SeedFate(**s) for s in prov["seeds"]],
                          compile_s=prov["compile_s"], run_s=prov["run_s"], extras=record["extras"],
-                         attempts=prov.get("attempts", 1))
+                         attempts=prov.get("attempts", 1), attempts_on=prov.get("attempts_on"))
 
     def provenance(self, config: Config) -> dict[str, Any]:
         """The record's provenance.json (read as is; call :meth:`has` first to validate)."""
@@ -270,6 +271,8 @@ class Store:
         prov.update(key=key, schema_version=SCHEMA_VERSION, budget=config.budget, method=config.method,
                     compile_s=float(result.compile_s), run_s=float(result.run_s), attempts=int(result.attempts),
                     seeds=[s.to_dict() for s in result.seeds], extras=sorted(extras))
+        if result.attempts_on:  # resumed from a checkpoint: where each attempt ran (the rest is the last's)
+            prov["attempts_on"] = result.attempts_on
         prov.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()))
 
         staging = self.root / ".tmp"

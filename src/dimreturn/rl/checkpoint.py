@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from dimreturn import machine
 from dimreturn.config import Config
 from dimreturn.files import write_atomic
 
@@ -132,6 +133,31 @@ def progress(config: Config, seed_offset: int = 0, root: str | os.PathLike | Non
     return min(1.0, int(meta["interval"]) / config.num_evals)
 
 
+def listing(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
+    """Every checkpoint under ``root`` (default :func:`default_root`), from the files' metadata
+    only: its directory name (the config key, ``-offset<n>`` for a seed offset), interval and
+    step reached, the run time summed over its attempts, when it was saved, the machine of each
+    attempt (:func:`dimreturn.machine.summary`: the last one's commit is a checkout that resumes
+    it), and what differs from this code's fingerprint for its key ([] : this code resumes it).
+    A file that does not read back is listed with its ``error``."""
+    base = Path(root).expanduser() if root is not None else default_root()
+    rows = []
+    for path in sorted(base.glob(f"*/{FILE}")) if base is not None and base.is_dir() else []:
+        row: dict[str, Any] = dict(name=path.parent.name, path=str(path), bytes=path.stat().st_size)
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                meta = json.loads(str(f["meta"]))
+        except Exception as error:  # damaged: a run would discard it
+            rows.append({**row, "error": f"{type(error).__name__}: {error}"})
+            continue
+        theirs = meta["fingerprint"]
+        ours = dict(theirs, source=source_digest(), format=FORMAT, jax=metadata.version("jax"),
+                    jaxlib=metadata.version("jaxlib"))
+        rows.append({**row, **{k: meta.get(k) for k in ("interval", "step", "run_s", "saved", "attempts", "attempts_on")},
+                     "key": theirs.get("key"), "differs": sorted(k for k in ours if ours[k] != theirs.get(k))})
+    return rows
+
+
 def remove(config: Config, seed_offset: int = 0, root: str | os.PathLike | None = None) -> None:
     """Delete the run's checkpoint, if any (its record is stored: nothing left to resume)."""
     where = directory(config, seed_offset, root)
@@ -143,13 +169,15 @@ def remove(config: Config, seed_offset: int = 0, root: str | os.PathLike | None 
 class Saved:
     """A checkpoint read back: the state (NumPy leaves), the metrics of each interval so far
     (``{name: [seeds]}``), the first attempt's compile time, the run time summed over the
-    attempts up to the save, and the number of those attempts."""
+    attempts up to the save, the number of those attempts and the machine each ran on."""
 
     state: Any
     history: list[dict[str, np.ndarray]]
     compile_s: float
     run_s: float
     attempts: int
+    #: The machine of each attempt up to the save (:func:`dimreturn.machine.summary`).
+    attempts_on: list[dict[str, Any]]
 
 
 def _is_replay(x: Any) -> bool:
@@ -194,6 +222,7 @@ class Checkpoint:
         self.fingerprint = fingerprint
         self.every_s = every_s
         self._last = time.perf_counter()
+        self._earlier: list[dict[str, Any]] = []  # the machines of the attempts before this one
 
     @classmethod
     def of(cls, config: Config, seed_offset: int = 0, checkpoints: bool | str | os.PathLike = True,
@@ -225,7 +254,7 @@ class Checkpoint:
         arrays = {f"state/{i}": np.asarray(x) for i, x in enumerate(leaves)}
         arrays.update({f"history/{name}": np.stack([m[name] for m in history]) for name in history[0]})
         meta = dict(fingerprint=self.fingerprint, interval=len(history), step=int(np.max(history[-1]["step"])),
-                    compile_s=compile_s, run_s=run_s, attempts=attempts,
+                    compile_s=compile_s, run_s=run_s, attempts=attempts, attempts_on=self.attempts_on(),
                     saved=time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()))
         arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
 
@@ -261,7 +290,17 @@ class Checkpoint:
         except Exception as error:  # a file damaged outside our atomic writes, or layouts that differ
             return self._discard(f"it does not read back ({type(error).__name__}: {error})")
         history = [{k: v[i] for k, v in stacked.items()} for i in range(meta["interval"])]
-        return Saved(state, history, meta["compile_s"], meta["run_s"], meta["attempts"])
+        self._earlier = list(meta["attempts_on"])
+        here = machine.summary()
+        if not machine.same_arithmetic(self._earlier[-1], here):
+            warnings.warn(f"checkpoint {self.path} was written on {self._earlier[-1].get('cpu', 'an unrecorded machine')} "
+                          f"and resumes on {here['cpu']}: the record will not be bit-identical to an uninterrupted "
+                          f"run on either (its provenance lists the machine of each attempt)", stacklevel=2)
+        return Saved(state, history, meta["compile_s"], meta["run_s"], meta["attempts"], self.attempts_on())
+
+    def attempts_on(self) -> list[dict[str, Any]]:
+        """The machine of every attempt so far, this one last (:func:`dimreturn.machine.summary`)."""
+        return [*self._earlier, machine.summary()]
 
     def _discard(self, why: str) -> None:
         warnings.warn(f"checkpoint {self.path} not resumed, removed: {why}; the run starts afresh", stacklevel=3)

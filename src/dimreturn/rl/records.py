@@ -57,6 +57,9 @@ class RunResult:
     run_s: float
     extras: dict[str, Any] = field(default_factory=dict)  # e.g. checkpoints for the target analysis
     attempts: int = 1  # processes the run took: more than one when it resumed from a checkpoint
+    #: The machine of each attempt (:func:`dimreturn.machine.summary`), when there were several;
+    #: None for a run in one process (the record's provenance names its machine).
+    attempts_on: list[dict[str, Any]] | None = None
 
     @property
     def diverged(self) -> list[SeedFate]:

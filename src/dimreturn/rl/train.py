@@ -16,6 +16,7 @@ interval's start, where it stays (:meth:`Train.interval`); the other seeds run o
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from typing import Any
@@ -436,11 +437,12 @@ class Train:
         t0 = time.perf_counter()
         saved = checkpoint.load(start.out_info) if checkpoint is not None else None
         if saved is None:
-            rs, history, earlier_s, attempts = start(keys), [], 0.0, 1
+            rs, history, earlier_s, attempts, attempts_on = start(keys), [], 0.0, 1, None
         else:
             shardings = jax.tree_util.tree_map(lambda s: s.sharding, start.out_info)
             rs, history = jax.device_put(saved.state, shardings), saved.history
             compile_s, earlier_s, attempts = saved.compile_s, saved.run_s, saved.attempts + 1
+            attempts_on = saved.attempts_on
             if bar is not None:
                 bar.n = int(history[-1]["step"].max())
                 bar.refresh()
@@ -459,7 +461,8 @@ class Train:
         if bar is not None:
             bar.close()
         stacked = {k: np.stack([m[k] for m in history]) for k in history[0]}
-        return rs, self.collect(rs, stacked, compile_s, run_s, seed_offset, attempts)
+        result = self.collect(rs, stacked, compile_s, run_s, seed_offset, attempts)
+        return rs, dataclasses.replace(result, attempts_on=attempts_on)
 
     def collect(self, final: RunnerState, metrics: dict, compile_s: float, run_s: float,
                 seed_offset: int = 0, attempts: int = 1) -> RunResult:
