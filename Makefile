@@ -40,12 +40,15 @@ $(STAMP): $(LOCK) installer.lock pyproject.toml
 book: $(STAMP)
 	$(BIN)/python -m dimreturn.book --budget $(BUDGET) --results $(RESULTS)
 
-# The whole suite, two workers: unit tests, every notebook at the smoke budget (one shared results
-# store), a checked build of the book and each page in headless Chromium. loadgroup keeps each half
-# of the book on one worker (see tests/test_book.py). The 25 slowest tests are listed at the end,
-# for keeping the suite under its 20-minute target.
+# The whole suite, three workers on the 2-core machine: unit tests, every notebook at the smoke
+# budget (one shared results store), a checked build of the book and each page in headless
+# Chromium. loadgroup keeps each half of the book on one worker (see tests/test_book.py); the third
+# worker runs unit tests while the other two wait (on a subprocess, a kernel, a lock held by the
+# other half), which two workers left idle: with it the two cores were busy 97 % of the suite's
+# time (README Timings). The 25 slowest tests are listed at the end, for keeping the suite under
+# its 20-minute target.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n 2 --dist loadgroup --durations=25 tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n 3 --dist loadgroup --durations=25 tests
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests -m "not book"

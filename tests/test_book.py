@@ -5,7 +5,8 @@ The notebooks share one results store for the whole session, across pytest-xdist
 config two pages need is trained once (the store's per-key lock makes the second page wait for
 the record and read it). ``xdist_group`` keeps each half of the book on one worker, ordered so
 that the grids one half reuses are trained by the other half first; run with
-``-n 2 --dist loadgroup`` (``make test``). Without xdist everything runs in order.
+``-n 3 --dist loadgroup`` (``make test``: the third worker takes unit tests). Without xdist
+everything runs in order.
 """
 
 from __future__ import annotations
