@@ -109,10 +109,14 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
+def code_fingerprint() -> dict[str, Any]:
+    """The code part of a :func:`fingerprint`: the file layout, the training sources, jax and jaxlib."""
+    return dict(format=FORMAT, source=source_digest(), jax=metadata.version("jax"), jaxlib=metadata.version("jaxlib"))
+
+
 def fingerprint(config: Config, seed_offset: int = 0) -> dict[str, Any]:
     """What a checkpoint must match to be resumed: the run (config and seeds) and the code."""
-    return dict(format=FORMAT, key=config.key, seed_offset=seed_offset, source=source_digest(),
-                jax=metadata.version("jax"), jaxlib=metadata.version("jaxlib"))
+    return dict(key=config.key, seed_offset=seed_offset, **code_fingerprint())
 
 
 def progress(config: Config, seed_offset: int = 0, root: str | os.PathLike | None = None) -> float:
@@ -151,8 +155,7 @@ def listing(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
             rows.append({**row, "error": f"{type(error).__name__}: {error}"})
             continue
         theirs = meta["fingerprint"]
-        ours = dict(theirs, source=source_digest(), format=FORMAT, jax=metadata.version("jax"),
-                    jaxlib=metadata.version("jaxlib"))
+        ours = dict(theirs, **code_fingerprint())
         rows.append({**row, **{k: meta.get(k) for k in ("interval", "step", "run_s", "saved", "attempts", "attempts_on")},
                      "key": theirs.get("key"), "differs": sorted(k for k in ours if ours[k] != theirs.get(k))})
     return rows
