@@ -7,6 +7,17 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 sys.path.insert(0, os.path.dirname(__file__))  # tests/toy.py
 
+# The programs the tests compile for themselves (a rollout, a target, a gradient checked against
+# finite differences) are compiled as the smoke budget compiles its runs: without XLA's backend
+# optimisation passes and with XLA:CPU's element-wise emitters (dimreturn.compile_cache), so in
+# about half the compile time; what the tests assert is the programs' meaning, which no compiler
+# option changes. The smoke runs themselves are unaffected: Config.compiler_options sets both
+# options explicitly, so a smoke run compiles here as anywhere. Set before JAX starts its backend;
+# the notebooks' kernels and the sweeps' workers inherit it. Measured on 11 files of unit tests,
+# side by side: 898 CPU s without, 750 with (README Timings has the suite's figure).
+os.environ["XLA_FLAGS"] = " ".join(
+    filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"]))
+
 # Every program the tests compile (the book's notebooks among them) goes into a JAX cache of
 # this test session only, shared by the xdist workers and the notebooks' kernels (they inherit
 # the environment): a smoke run a unit test compiled is read back when a notebook trains the same
