@@ -18,7 +18,7 @@ def keys(configs):
 # at 1, 3, 5 and CE-NN at 1, its baseline with the probes. DQN on Breakout and Asterix (the campaign's
 # committed game) at 0, 1, 5.
 EXPECTED = {
-    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2) + (1 + 1 + 3 + 1),
+    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2) + (1 + 2 + 3 + 1),
     ("sac_main", "smoke"): 1 * (1 + 5 * 1),
     ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 2, ("ddpg_main", "smoke"): 6,
     ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 3 * (1 + 2 * 2),
@@ -29,7 +29,7 @@ EXPECTED = {
     ("discount", "smoke"): 1 + 2 * 1,
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
     ("probes", "paper"): 5, ("probes", "quick"): 1, ("probes", "smoke"): 1,
-    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 25 + 5, ("gradients", "smoke"): 2 * 6,
+    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 25 + 6, ("gradients", "smoke"): 2 * 6,
 }
 
 
@@ -228,7 +228,7 @@ def test_quick_keeps_the_small_envs_and_the_campaigns_committed_cells():
     assert {c.env for c in configs} == {"inverted_pendulum", "cartpole_swingup", "hopper"}
     hopper = sorted((c.method, c.horizon, c.probes is not None) for c in configs if c.env == "hopper")
     assert hopper == [("sac", 0, True), ("sac-ce-ensemble", 1, False), ("sac-ce-oracle", 1, False),
-                      ("sac-retrace", 1, False), ("sac-retrace", 3, False), ("sac-retrace", 5, False)]
+                      ("sac-ce-oracle", 3, False), ("sac-retrace", 1, False), ("sac-retrace", 3, False), ("sac-retrace", 5, False)]
     assert {c.env for c in GRIDS["dqn_main"].configs("quick")} == {"breakout", "asterix", "space_invaders"}
 
 
