@@ -15,8 +15,10 @@ sys.path.insert(0, os.path.dirname(__file__))  # tests/toy.py
 # options explicitly, so a smoke run compiles here as anywhere. Set before JAX starts its backend;
 # the notebooks' kernels and the sweeps' workers inherit it. Measured on 11 files of unit tests,
 # side by side: 898 CPU s without, 750 with (README Timings has the suite's figure).
+from dimreturn.compile_cache import UNOPTIMIZED, WITHOUT_FUSION_EMITTERS, xla_flags  # noqa: E402 (imports no JAX)
+
 os.environ["XLA_FLAGS"] = " ".join(
-    filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"]))
+    filter(None, [os.environ.get("XLA_FLAGS"), *xla_flags(UNOPTIMIZED, WITHOUT_FUSION_EMITTERS)]))
 
 # Every program the tests compile (the book's notebooks among them) goes into a JAX cache of
 # this test session only, shared by the xdist workers and the notebooks' kernels (they inherit

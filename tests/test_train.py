@@ -95,6 +95,29 @@ def test_one_seed_program_matches_the_vmapped_one():
         np.testing.assert_allclose(m1[k], m2[k], rtol=1e-4, atol=1e-5, err_msg=k)
 
 
+def test_xla_flags_are_options_xla_accepts_for_a_whole_process():
+    # The command-line form the test session gives every program (tests/conftest.py): XLA aborts
+    # a process whose XLA_FLAGS names an option it does not know or a value it cannot parse.
+    import os
+    import subprocess
+    import sys
+
+    from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED, WITHOUT_FUSION_EMITTERS, xla_flags
+
+    assert xla_flags(UNOPTIMIZED, WITHOUT_FUSION_EMITTERS) == [
+        "--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"]
+
+    def run(flags):
+        env = {**os.environ, "XLA_FLAGS": " ".join(flags), "JAX_PLATFORMS": "cpu"}
+        code = "import jax, jax.numpy as jnp; print(float(jax.jit(lambda x: jnp.sin(x).sum())(jnp.ones(4))))"
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+
+    ok = run(xla_flags(LIGHTLY_OPTIMIZED, UNOPTIMIZED, WITHOUT_FUSION_EMITTERS))
+    assert ok.returncode == 0, ok.stderr
+    assert abs(float(ok.stdout.split()[-1]) - 4 * np.sin(1.0)) < 1e-5
+    assert run(xla_flags({"xla_cpu_use_fusion_emiters": False})).returncode != 0  # misspelt: refused
+
+
 @pytest.mark.parametrize("budget", ["smoke", "quick", "paper"])
 def test_only_smoke_compiles_unoptimised_and_not_backprop_through_the_simulator(budget):
     from dimreturn.compile_cache import LIGHTLY_OPTIMIZED, UNOPTIMIZED, WITHOUT_FUSION_EMITTERS

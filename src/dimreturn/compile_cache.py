@@ -24,6 +24,13 @@ LIGHTLY_OPTIMIZED = {"xla_backend_optimization_level": 1}
 #: nothing whose values are kept (a record at another budget, a constant baked into one) uses them.
 WITHOUT_FUSION_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 
+
+def xla_flags(*options: dict) -> list[str]:
+    """The command-line form of compiler options (``--name=value``, booleans lower-cased), for
+    ``XLA_FLAGS``: the way to give every program of a process the options a run gives its own."""
+    return [f"--{k}={str(v).lower() if isinstance(v, bool) else v}" for o in options for k, v in o.items()]
+
+
 #: Environment variable naming the cache directory; "off" disables the cache.
 CACHE_ENV = "DIMRETURN_JAX_CACHE"
 
