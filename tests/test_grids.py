@@ -21,7 +21,7 @@ EXPECTED = {
     ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2) + (1 + 2 + 3 + 1),
     ("sac_main", "smoke"): 1 * (1 + 5 * 1),
     ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 2, ("ddpg_main", "smoke"): 6,
-    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 3 * (1 + 2 * 2),
+    ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 4 * (1 + 2 * 2),
     ("dqn_main", "smoke"): 2 * (1 + 2 * 1),
     ("sac_particles", "paper"): 5 * (1 + 4 * 6), ("sac_particles", "quick"): 2,
     ("sac_particles", "smoke"): 1 + 2 * 1,
@@ -159,10 +159,13 @@ def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with
     assert campaign_configs("smoke") == campaign_configs("paper") == []
     kept = {c.key for g in GRIDS.values() for c in g.configs("quick")}
     assert runs and not {c.key for c in runs} & kept and len(keys(runs)) == len(runs)
-    # Priority: Hopper's critic expansion first (its baseline is committed); the MinAtar games last.
+    # Priority: Hopper's critic expansion first (its baseline is committed); the MinAtar games last,
+    # in CAMPAIGN and so among the runs still missing (whether or not any game is still missing).
     assert runs[0].env == "hopper" and runs[0].method == "sac-ce-oracle"
+    order = [grid for grid, *_ in CAMPAIGN]
+    assert order[-1] == "dqn_main" and order == sorted(order, key=lambda grid: grid == "dqn_main")
     continuous = [c for c in runs if not c.discrete]
-    assert runs[-1].discrete and not any(c.discrete for c in runs[:len(continuous)])
+    assert not any(c.discrete for c in runs[:len(continuous)])
     # Every cell of CAMPAIGN, each horizon once; the plain runs of the probed envs carry the
     # budget's probes, nothing else does.
     def cell(c):
@@ -229,7 +232,7 @@ def test_quick_keeps_the_small_envs_and_the_campaigns_committed_cells():
     hopper = sorted((c.method, c.horizon, c.probes is not None) for c in configs if c.env == "hopper")
     assert hopper == [("sac", 0, True), ("sac-ce-ensemble", 1, False), ("sac-ce-oracle", 1, False),
                       ("sac-ce-oracle", 3, False), ("sac-retrace", 1, False), ("sac-retrace", 3, False), ("sac-retrace", 5, False)]
-    assert {c.env for c in GRIDS["dqn_main"].configs("quick")} == {"breakout", "asterix", "space_invaders"}
+    assert {c.env for c in GRIDS["dqn_main"].configs("quick")} == {"breakout", "asterix", "space_invaders", "freeway"}
 
 
 def test_dropped_says_what_a_budget_leaves_out():
