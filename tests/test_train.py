@@ -112,7 +112,7 @@ def test_xla_flags_are_options_xla_accepts_for_a_whole_process():
         code = "import jax, jax.numpy as jnp; print(float(jax.jit(lambda x: jnp.sin(x).sum())(jnp.ones(4))))"
         return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
 
-    ok = run(xla_flags(LIGHTLY_OPTIMIZED, UNOPTIMIZED, WITHOUT_FUSION_EMITTERS))
+    ok = run(xla_flags(LIGHTLY_OPTIMIZED, WITHOUT_FUSION_EMITTERS))  # the other options a run gives its own
     assert ok.returncode == 0, ok.stderr
     assert abs(float(ok.stdout.split()[-1]) - 4 * np.sin(1.0)) < 1e-5
     assert run(xla_flags({"xla_cpu_use_fusion_emiters": False})).returncode != 0  # misspelt: refused
