@@ -58,6 +58,25 @@ def test_any_field_change_gives_a_new_key(change):
     assert Config(**fields).key != BASE.key
 
 
+def test_a_budgets_change_of_one_envs_hyperparameters_reaches_that_env_alone():
+    # quick trains HalfCheetah's temperature at 3e-4 (brax's rate); every other env and budget keeps
+    # the paper's 5e-5 (tab:hyper_parameters), and a config that names its hyperparameters keeps them.
+    from dimreturn.config import BUDGETS
+
+    assert BUDGETS["quick"].continuous_by_env == {"halfcheetah": {"alpha_lr": 3e-4}}
+    paper = ContinuousHyper().alpha_lr
+    assert paper == 5e-5
+    assert Config("halfcheetah", budget="quick").continuous.alpha_lr == 3e-4
+    assert Config("halfcheetah", expansion="critic", horizon=3, budget="quick").continuous.alpha_lr == 3e-4
+    for env, budget in (("halfcheetah", "paper"), ("halfcheetah", "smoke"), ("hopper", "quick"), ("walker2d", "quick")):
+        assert Config(env, budget=budget).continuous.alpha_lr == paper, (env, budget)
+    named = Config("halfcheetah", budget="quick", continuous=ContinuousHyper(tau=0.01)).continuous
+    assert (named.alpha_lr, named.tau) == (paper, 0.01)
+    # The change is part of the run, so of its key.
+    assert (Config("halfcheetah", budget="quick").key
+            != Config("halfcheetah", budget="quick", continuous=ContinuousHyper()).key)
+
+
 # ----- keys that survive a new field --------------------------------------------------------
 RESULTS = TESTS.parent / "results"
 #: The fields of the keyed dataclasses when the first records were stored. A field added since is

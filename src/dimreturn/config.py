@@ -140,7 +140,8 @@ ENV_PRESETS: dict[str, EnvPreset] = {
 
 @dataclass(frozen=True)
 class ContinuousHyper:
-    """SAC / DDPG settings shared by every env (arXiv 2412.20537, appendix, ``tab:hyper_parameters``)."""
+    """SAC / DDPG settings shared by every env (arXiv 2412.20537, appendix, ``tab:hyper_parameters``);
+    a budget may change some for one env (:attr:`BudgetSpec.continuous_by_env`)."""
 
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
@@ -305,6 +306,8 @@ class BudgetSpec:
     ensemble_eval_starts: int | None = None
     dqn_eps_steps: int | None = None
     dqn_target_period: int | None = None
+    #: what an env changes of :class:`ContinuousHyper` at this budget, where a config gives none
+    continuous_by_env: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     #: False: XLA compiles the run without its backend optimisation passes (``compiler_options``).
     #: For the smoke budget, whose numbers mean nothing and whose runs are mostly compile time.
     xla_optimization: bool = True
@@ -335,6 +338,13 @@ BUDGETS: dict[str, BudgetSpec] = {
         # The locomotion tasks' warm-up: the paper's 65,536 random transitions would be twice the
         # run; 5,120 (320 steps of the 16 envs) is the usual SAC start on these tasks.
         min_replay_by_env={"hopper": 5_120, "walker2d": 5_120, "halfcheetah": 5_120},
+        # HalfCheetah's temperature learns at brax's rate, 3e-4 (its SAC trainer's fixed value).
+        # The paper's 5e-5 is sized for 1M transitions: in quick's 25k updates it takes alpha
+        # from 1.0 to about 0.4 only, and on HalfCheetah, whose reward has no alive bonus, the
+        # entropy term then outweighs the reward and SAC does not learn (the Benchmarks page's
+        # learning check). Hopper and Walker2d learn at 5e-5 as well as brax's trainer at 3e-4 does
+        # (the same check), and keep the paper's value.
+        continuous_by_env={"halfcheetah": {"alpha_lr": 3e-4}},
     ),
     "paper": BudgetSpec("paper", seeds=9, eval_envs=128),
 }
@@ -470,7 +480,8 @@ class Config:
             set_("dqn", dqn)
         else:
             set_("dqn", None)
-            set_("continuous", self.continuous or ContinuousHyper())
+            set_("continuous", self.continuous
+                 or ContinuousHyper(**budget.continuous_by_env.get(self.env, {})))
         if self.model == "ensemble":
             ens = self.ensemble or EnsembleHyper()
             if self.ensemble is None:  # the budget's sizes, where it sets them

@@ -44,7 +44,7 @@ def budget_table():
     import pandas as pd
 
     def shown(v) -> str:
-        if v is None:
+        if v is None or v == {}:  # an empty per-env mapping changes nothing either
             return "–"
         return f"{v:,}" if isinstance(v, int) and not isinstance(v, bool) else str(v)
 
