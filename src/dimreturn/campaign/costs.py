@@ -176,8 +176,9 @@ def _machine() -> dict:
 def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) -> Probe:
     """Time ``config``'s compile, start, ``segments`` cut intervals and one evaluation alone;
     ``steps``: env steps of a segment at most (default :data:`SEGMENT_STEPS` of its family).
-    With probes, they are also timed alone, once after each segment, and left out of the
-    segments that ended with them (:attr:`Probe.probes_s`)."""
+    With probes, they are also timed alone, once after the last segment (their program does the
+    same work at every checkpoint, and on the locomotion tasks one call takes minutes), and left
+    out of the segments that ended with them (:attr:`Probe.probes_s`)."""
     import jax
 
     from dimreturn.rl.contracts import schedule
@@ -215,9 +216,10 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
         if probe_alone is not None:
             from dimreturn.rl.probes import probed as probed_at
 
-            with _Clock() as clock:
-                jax.block_until_ready(probe_alone(rs))
-            probed.append(clock)
+            if i == segments:
+                with _Clock() as clock:
+                    jax.block_until_ready(probe_alone(rs))
+                probed.append(clock)
             due.append(bool(probed_at(config.probes.every, i, real.num_intervals)))
 
     def per_step(of: str) -> tuple[list[float], float, float, float]:
