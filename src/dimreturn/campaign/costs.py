@@ -201,8 +201,8 @@ def measure(config: Config, segments: int = SEGMENTS, steps: int | None = None) 
     probe_alone = None
     if train.probes is not None:  # the checkpoint's probes alone, compiled apart as the evaluation is,
         # and over the seeds as the run measures them: one after the other
-        probe_alone = jax.jit(lambda s: train.measure_probes(s)[1])
-        jax.block_until_ready(probe_alone(rs))
+        # compiled ahead of time, not by a first call: one call takes minutes on the locomotion tasks
+        probe_alone = jax.jit(lambda s: train.measure_probes(s)[1]).lower(rs).compile()
     segments_, evals, probed = [], [], []
     due = []  # per segment: whether it ended with the probes (dimreturn.rl.probes.probed)
     for i in range(1, segments + 1):
