@@ -12,7 +12,9 @@ Per task (``dimreturn.envs.locomotion``) and Brax pipeline (positional, spring, 
   and its mean magnitude;
 - whether a whole random-policy episode stays physically sane: every number finite, the torso
   between the floor and 3 m, no body faster than 50 m/s (range of torso heights and the largest
-  speed shown).
+  speed shown);
+- with ``--trained``, the same for an episode of a trained policy: SAC H = 0 trained on the task at
+  the quick budget with one seed (minutes to an hour per task and pipeline here).
 
 ``--tasks`` prints, per task, the authors' definition (which ours is) beside Brax 0.14's env of
 the same name, read from both systems, and the deviations that remain
@@ -62,15 +64,17 @@ def update_cpu_seconds(name: str, horizon: int = 3) -> float:
     return measure(config, segments=3).step_cpu_s
 
 
-def random_episode(env: envs.Env, batch: int = 8) -> dict:
-    """Torso height range, largest body speed and finiteness along whole random episodes (no reset)."""
+def episode(env: envs.Env, act=None, batch: int = 8) -> dict:
+    """Torso height range, largest body speed and finiteness along ``batch`` whole episodes (no
+    reset) under ``act(obs, key) -> action``; default: uniform random actions."""
+    act = act or (lambda obs, key: env.random_action(key))
 
     @jax.jit
     def run(key):
         state = jax.vmap(env.reset)(jax.random.split(key, batch))
 
         def body(state, key):
-            action = jax.vmap(env.random_action)(jax.random.split(key, batch))
+            action = jax.vmap(act)(state.obs, jax.random.split(key, batch))
             state = jax.vmap(env.step)(state, action)
             xd = state.sim.xd.vel
             return state, (state.sim.x.pos[:, 0, 2], jnp.max(jnp.linalg.norm(xd, axis=-1), axis=-1),
@@ -82,6 +86,28 @@ def random_episode(env: envs.Env, batch: int = 8) -> dict:
     return dict(z_min=float(np.nanmin(z)), z_max=float(np.nanmax(z)), speed=float(np.nanmax(speed)),
                 finite=bool(finite.all()), sane=bool(finite.all() and np.nanmin(z) > 0 and np.nanmax(z) < 3
                                                      and np.nanmax(speed) < 50))
+
+
+def trained_episode(name: str, transitions: int | None = None) -> dict:
+    """:func:`episode` under the evaluation policy (SAC's stochastic one) of SAC H = 0 trained on
+    ``name`` at the quick budget with one seed (``transitions``: fewer than quick's), and that
+    run's last evaluation return: a policy that moves the body as training makes it, which random
+    actions do not (a hopper that hops, a cheetah that runs)."""
+    from dimreturn.config import Config
+    from dimreturn.rl.train import Train
+
+    changes = {} if transitions is None else dict(total_steps=transitions)
+    train = Train(Config(name, agent="sac", budget="quick", seeds=1, **changes))
+    keys = train.keys()
+    rs, result = train.execute(train.compile(keys), keys, progress=True)
+    agent, norm = jax.tree_util.tree_map(lambda x: x[0], (rs.agent, rs.norm))  # the one seed
+    out = episode(train.env, lambda obs, key: train.agent.eval_act(agent, norm, obs, key))
+    return {**out, "eval_return": float(result.metrics["eval_return"].iloc[-1]), "transitions": train.config.total_steps}
+
+
+def _sanity(ep) -> str:
+    return ep if isinstance(ep, str) else (f"{'yes' if ep['sane'] else 'NO'}, {ep['z_min']:.2f} to "
+                                           f"{ep['z_max']:.2f}, {ep['speed']:.1f}")
 
 
 def _values(xs, digits=3) -> str:
@@ -146,6 +172,9 @@ def main(argv=None) -> None:
     parser.add_argument("--backends", nargs="*", default=list(locomotion.BACKENDS), choices=list(locomotion.BACKENDS))
     parser.add_argument("--no-update", action="store_true", help="skip the SAC-CE update column (its compile is slow)")
     parser.add_argument("--tasks", action="store_true", help="the task-definition tables")
+    parser.add_argument("--trained", type=int, nargs="?", const=-1, default=None, metavar="TRANSITIONS",
+                        help="add the trained-policy episode column: SAC H = 0 trained at quick with one seed "
+                             "(TRANSITIONS: fewer than quick's; minutes to an hour per task)")
     args = parser.parse_args(argv)
     if args.tasks:
         print("<!-- benchmarks/locomotion.py --tasks -->")
@@ -154,8 +183,9 @@ def main(argv=None) -> None:
     print(f"<!-- benchmarks/locomotion.py; jax {jax.__version__}, {jax.devices()[0].device_kind}, "
           f"{time.strftime('%Y-%m-%d')} -->")
     print("| task | backend | dt | sim steps/s, batch 128 | SAC-CE H=3 update, batch 256 (CPU s) "
-          "| gradient through 30 steps: finite, mean abs | random episode: sane, torso z, max speed (m/s) |")
-    print("|---|---|---|---|---|---|---|")
+          "| gradient through 30 steps: finite, mean abs | random episode: sane, torso z, max speed (m/s) "
+          "| trained policy's episode: sane, torso z, max speed (m/s); its eval return |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in args.envs:
         for backend in args.backends:
             on_backend(name, backend)
@@ -165,11 +195,14 @@ def main(argv=None) -> None:
             update = "not run" if args.no_update else bench.cell(bench.attempt(update_cpu_seconds, name), ".3f")
             grad = bench.attempt(bench.return_gradient, agent, 8, 30)
             grad = grad if isinstance(grad, str) else f"{'yes' if grad[0] else 'NO'}, {grad[1]:.1e}"
-            ep = bench.attempt(random_episode, agent)
-            ep = ep if isinstance(ep, str) else (f"{'yes' if ep['sane'] else 'NO'}, {ep['z_min']:.2f} to "
-                                                 f"{ep['z_max']:.2f}, {ep['speed']:.1f}")
-            print(f"| {name} | {backend} | {float(agent.brax_env.dt):.3f} | {rate} | {update} | {grad} | {ep} |",
-                  flush=True)
+            ep = _sanity(bench.attempt(episode, agent))
+            trained = "not run"
+            if args.trained is not None:
+                t = bench.attempt(trained_episode, name, None if args.trained < 0 else args.trained)
+                trained = _sanity(t) + ("" if isinstance(t, str) else
+                                        f"; {t['eval_return']:.0f} after {t['transitions']:,} transitions")
+            print(f"| {name} | {backend} | {float(agent.brax_env.dt):.3f} | {rate} | {update} | {grad} | {ep} "
+                  f"| {trained} |", flush=True)
 
 
 if __name__ == "__main__":
