@@ -152,6 +152,30 @@ def test_measure_times_the_pieces_of_the_real_program():
     assert CostTable([p]).estimate(c).source == "measured"
 
 
+def test_measure_times_a_probed_runs_checkpoint_probes_once_and_leaves_them_out_of_its_steps():
+    """At smoke, with the Q4/Q5 probes: they are timed alone (a cost per checkpoint), and a
+    segment that ended with them (the schedule's own rule, ``probes.probed``) counts its steps
+    without them; the table adds them once per probed checkpoint of the run."""
+    from dimreturn.config import Probes
+    from dimreturn.rl.probes import probed
+
+    c = Config("inverted_pendulum", budget="smoke", probes=Probes.for_budget("smoke"))
+    p = costs.measure(c, segments=2)
+    assert p.probes_s > 0 and p.probes_cpu_s > 0
+    due = bool(probed(c.probes.every, 2, schedule(c).num_intervals))  # the second segment, the one counted
+    for wall, of in (("", "_s"), ("_cpu", "_cpu_s")):
+        segment, eval_, probes_ = getattr(p, f"segment{of}")[1], getattr(p, f"eval{of}"), getattr(p, f"probes{of}")
+        expected = max(segment - eval_ - (probes_ if due else 0.0), 0) / p.segment_steps
+        assert getattr(p, f"step{wall}_s") == pytest.approx(expected)
+    plain = costs.measure(c.replace(probes=None), segments=2)
+    assert plain.probes_s == plain.probes_cpu_s == 0.0
+    n = schedule(c).num_intervals
+    checkpoints = sum(bool(probed(c.probes.every, i, n)) for i in range(1, n + 1))
+    without = dataclasses.replace(p, probes_s=0.0, probes_cpu_s=0.0)
+    assert (CostTable([p]).estimate(c).run_s - CostTable([without]).estimate(c).run_s
+            == pytest.approx(checkpoints * p.probes_cpu_s))
+
+
 def test_a_probe_whose_process_dies_is_reported_and_the_others_are_stored(tmp_path, capsys):
     from sweep_fakes import probe_worker_that_dies_on_the_baseline
 
