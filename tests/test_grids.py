@@ -14,11 +14,11 @@ def keys(configs):
 
 # Per grid and budget: runs = envs * gammas * agents * (1 baseline + methods * horizons > 0);
 # quick keeps cells: SAC on IP CE-oracle and Retrace at H 1, 3, 5, 10, the ensembles at 1, 5, AE-oracle
-# at 1; on Cartpole CE-oracle and Retrace at 1, 5; on Hopper (the campaign's committed cells) Retrace
-# at 1, 3, 5 and CE-NN at 1, its baseline with the probes. DQN on Breakout and Asterix (the campaign's
-# committed game) at 0, 1, 5.
+# at 1; on Cartpole CE-oracle and Retrace at 1, 5; on Hopper (the campaign's committed cells)
+# CE-oracle and Retrace at 1, 3, 5 and CE-NN at 1, its baseline with the probes. DQN on Breakout and
+# the campaign's committed games (Asterix, SpaceInvaders, Freeway) at 0, 1, 5.
 EXPECTED = {
-    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2) + (1 + 2 + 3 + 1),
+    ("sac_main", "paper"): 5 * (1 + 5 * 6), ("sac_main", "quick"): (1 + 2 * 4 + 2 * 2 + 1) + (1 + 2 * 2) + (1 + 3 + 3 + 1),
     ("sac_main", "smoke"): 1 * (1 + 5 * 1),
     ("ddpg_main", "paper"): 155, ("ddpg_main", "quick"): 1 + 2 * 2, ("ddpg_main", "smoke"): 6,
     ("dqn_main", "paper"): 4 * (1 + 2 * 4), ("dqn_main", "quick"): 4 * (1 + 2 * 2),
@@ -29,7 +29,7 @@ EXPECTED = {
     ("discount", "smoke"): 1 + 2 * 1,
     ("target_analysis", "paper"): 5, ("target_analysis", "quick"): 1, ("target_analysis", "smoke"): 1,
     ("probes", "paper"): 5, ("probes", "quick"): 1, ("probes", "smoke"): 1,
-    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 25 + 6, ("gradients", "smoke"): 2 * 6,
+    ("gradients", "paper"): 2 * 155, ("gradients", "quick"): 25 + 7, ("gradients", "smoke"): 2 * 6,
 }
 
 
@@ -159,9 +159,14 @@ def test_the_campaign_is_the_locomotion_and_minatar_cells_in_priority_order_with
     assert campaign_configs("smoke") == campaign_configs("paper") == []
     kept = {c.key for g in GRIDS.values() for c in g.configs("quick")}
     assert runs and not {c.key for c in runs} & kept and len(keys(runs)) == len(runs)
-    # Priority: Hopper's critic expansion first (its baseline is committed); the MinAtar games last,
+    # Priority: the runs still missing come in CAMPAIGN's order (each run's cell: the first that
+    # holds its env and horizon, and its method unless it is the plain run); the MinAtar games last,
     # in CAMPAIGN and so among the runs still missing (whether or not any game is still missing).
-    assert runs[0].env == "hopper" and runs[0].method == "sac-ce-oracle"
+    def cell(c):
+        return next(i for i, (_, env, method, hs) in enumerate(CAMPAIGN)
+                    if env == c.env and c.horizon in hs and (c.horizon == 0 or c.method.endswith(method)))
+
+    assert [cell(c) for c in runs] == sorted(cell(c) for c in runs)
     order = [grid for grid, *_ in CAMPAIGN]
     assert order[-1] == "dqn_main" and order == sorted(order, key=lambda grid: grid == "dqn_main")
     continuous = [c for c in runs if not c.discrete]
@@ -231,7 +236,7 @@ def test_quick_keeps_the_small_envs_and_the_campaigns_committed_cells():
     assert {c.env for c in configs} == {"inverted_pendulum", "cartpole_swingup", "hopper"}
     hopper = sorted((c.method, c.horizon, c.probes is not None) for c in configs if c.env == "hopper")
     assert hopper == [("sac", 0, True), ("sac-ce-ensemble", 1, False), ("sac-ce-oracle", 1, False),
-                      ("sac-ce-oracle", 3, False), ("sac-retrace", 1, False), ("sac-retrace", 3, False), ("sac-retrace", 5, False)]
+                      ("sac-ce-oracle", 3, False), ("sac-ce-oracle", 5, False), ("sac-retrace", 1, False), ("sac-retrace", 3, False), ("sac-retrace", 5, False)]
     assert {c.env for c in GRIDS["dqn_main"].configs("quick")} == {"breakout", "asterix", "space_invaders", "freeway"}
 
 

@@ -297,7 +297,7 @@ _QUICK = {
                               "ae-oracle": (0, 1), "ae-ensemble": QUICK_ENDS},
         "cartpole_swingup": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS},
         # the campaign's committed cells (CAMPAIGN): Hopper's plain run measures the probes
-        "hopper": {"ce-oracle": (0, 1, 3), "retrace": QUICK_HORIZONS, "ce-ensemble": (0, 1)}}, probes=QUICK_PROBED),
+        "hopper": {"ce-oracle": (0, 1, 3, 5), "retrace": QUICK_HORIZONS, "ce-ensemble": (0, 1)}}, probes=QUICK_PROBED),
     # Breakout, and the campaign's committed games (CAMPAIGN: Asterix, SpaceInvaders, Freeway), at the same cells
     "dqn_main": Scope(envs=QUICK_DQN_ENVS + ("asterix", "space_invaders", "freeway"), horizons=QUICK_ENDS),
     "ddpg_main": Scope(cells={"inverted_pendulum": {"ce-oracle": QUICK_ENDS, "retrace": QUICK_ENDS}}),
