@@ -149,6 +149,7 @@ def test_measure_times_the_pieces_of_the_real_program():
     assert min(p.compile_s, p.start_s, p.eval_s, p.compile_cpu_s, p.start_cpu_s, p.eval_cpu_s) > 0
     assert p.step_s == pytest.approx(max(p.segment_s[1] - p.eval_s, 0) / p.segment_steps)
     assert p.step_cpu_s == pytest.approx(max(p.segment_cpu_s[1] - p.eval_cpu_s, 0) / p.segment_steps)
+    assert p.probes_s == p.probes_cpu_s == 0.0  # a run without the Q4/Q5 probes
     assert CostTable([p]).estimate(c).source == "measured"
 
 
@@ -163,12 +164,10 @@ def test_measure_times_a_probed_runs_checkpoint_probes_once_and_leaves_them_out_
     p = costs.measure(c, segments=2)
     assert p.probes_s > 0 and p.probes_cpu_s > 0
     due = bool(probed(c.probes.every, 2, schedule(c).num_intervals))  # the second segment, the one counted
-    for wall, of in (("", "_s"), ("_cpu", "_cpu_s")):
-        segment, eval_, probes_ = getattr(p, f"segment{of}")[1], getattr(p, f"eval{of}"), getattr(p, f"probes{of}")
-        expected = max(segment - eval_ - (probes_ if due else 0.0), 0) / p.segment_steps
-        assert getattr(p, f"step{wall}_s") == pytest.approx(expected)
-    plain = costs.measure(c.replace(probes=None), segments=2)
-    assert plain.probes_s == plain.probes_cpu_s == 0.0
+    assert due  # smoke probes at its second checkpoint, so the subtraction below is exercised
+    assert p.step_s == pytest.approx(max(p.segment_s[1] - p.eval_s - due * p.probes_s, 0) / p.segment_steps)
+    assert p.step_cpu_s == pytest.approx(max(p.segment_cpu_s[1] - p.eval_cpu_s - due * p.probes_cpu_s, 0)
+                                         / p.segment_steps)
     n = schedule(c).num_intervals
     checkpoints = sum(bool(probed(c.probes.every, i, n)) for i in range(1, n + 1))
     without = dataclasses.replace(p, probes_s=0.0, probes_cpu_s=0.0)
